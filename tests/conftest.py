@@ -1,0 +1,35 @@
+import pytest
+import torch
+
+from torchhand.model import HandModel
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+@pytest.fixture(params=[torch.float32, torch.float64], ids=["f32", "f64"])
+def dtype(request):
+    return request.param
+
+
+@pytest.fixture(scope="session")
+def model64():
+    return HandModel(dtype=torch.float64)
+
+
+@pytest.fixture(scope="session")
+def model32():
+    return HandModel()
+
+
+def random_poses(model, n, seed=0, rot=1.0, trans=0.1):
+    """In-limit joint angles, random palm placement; built on CPU, then moved."""
+    g = torch.Generator().manual_seed(seed)
+    pose = model.random_pose(n, generator=g).cpu()
+    pose[:, :3] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * trans
+    pose[:, 3:6] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * rot
+    return pose.to(model.device)

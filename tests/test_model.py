@@ -1,0 +1,162 @@
+import pytest
+import torch
+
+from torchhand.errors import DeviceError, DTypeError, ModelError, NonFiniteError, ShapeError, TorchhandError
+from torchhand.model import HandModel, retract_pose
+from torchhand.shape import HandShape
+
+from .conftest import random_poses
+
+
+def test_layout(model32):
+    assert len(model32.param_names) == 27 and len(model32.keypoint_names) == 21
+    assert model32.param_names[:6] == ("palm_x", "palm_y", "palm_z", "palm_rx", "palm_ry", "palm_rz")
+    assert model32.lower.shape == model32.upper.shape == (27,)
+    assert (model32.lower[6:] < model32.upper[6:]).all()
+    assert model32.rest_pose(2, 3).shape == (2, 3, 27)
+    assert model32.segment_frames(model32.rest_pose(4)).shape == (4, 16, 4, 4)
+
+
+def test_shapes_and_dtypes(dtype, device):
+    m = HandModel(dtype=dtype).to(device)
+    p = random_poses(m, 6).reshape(2, 3, 27)
+    means, covs = m.gaussians(p)
+    assert means.shape == (2, 3, 16, 3) and covs.shape == (2, 3, 16, 3, 3)
+    assert m.keypoints(p).shape == (2, 3, 21, 3)
+    k, J = m.keypoint_jacobian(p)
+    assert J.shape == (2, 3, 21, 3, 27) and J.dtype == dtype and J.device.type == device.type
+    Jm, Jr = m.segment_jacobians(p)
+    assert Jm.shape == Jr.shape == (2, 3, 16, 3, 27)
+
+
+def test_batched_equals_singles(model64):
+    p = random_poses(model64, 5)
+    k = model64.keypoints(p)
+    means, covs = model64.gaussians(p)
+    for i in range(5):
+        assert torch.allclose(model64.keypoints(p[i]), k[i], atol=1e-14)
+        m_i, c_i = model64.gaussians(p[i : i + 1])
+        assert torch.allclose(m_i[0], means[i], atol=1e-14) and torch.allclose(c_i[0], covs[i], atol=1e-14)
+
+
+def test_float32_matches_float64(model32, model64):
+    p = random_poses(model64, 8)
+    assert torch.allclose(model32.keypoints(p.float()).double(), model64.keypoints(p), atol=1e-6)
+
+
+def test_jacobians_match_autograd(model64):
+    p = random_poses(model64, 3, seed=3)
+    k, Jk = model64.keypoint_jacobian(p)
+    Jm, Jr = model64.segment_jacobians(p)
+    for i in range(3):
+
+        def f(d, i=i):
+            st = model64._state(retract_pose(p[i : i + 1], d[None]), False, analytical_grad=False)
+            return torch.cat([st.keypoints.reshape(-1), st.means.reshape(-1), st.T_world_segment.reshape(-1)])
+
+        J = torch.autograd.functional.jacobian(f, torch.zeros(27, dtype=torch.float64))
+        assert (J[:63].reshape(21, 3, 27) - Jk[i]).abs().max() < 1e-8
+        assert (J[63:111].reshape(16, 3, 27) - Jm[i]).abs().max() < 1e-8
+        # rotation: dR/dq = [w]_x R with w the angular Jacobian column
+        dT = J[111:].reshape(16, 4, 4, 27)
+        R = model64.segment_frames(p[i])[:, :3, :3]
+        from torchhand.so3 import skew
+
+        pred = torch.einsum("kabq,kbc->kacq", skew(Jr[i].permute(0, 2, 1)).permute(0, 2, 3, 1), R)
+        assert (dT[:, :3, :3] - pred).abs().max() < 1e-8
+
+
+def test_covariance_is_rotated_local_shape(model64):
+    p = random_poses(model64, 2)
+    T = model64.segment_frames(p)
+    _, covs = model64.gaussians(p)
+    R = T[..., :3, :3]
+    assert torch.allclose(covs, R @ model64.segment_covariances_local @ R.transpose(-1, -2), atol=1e-15)
+    ev = torch.linalg.eigvalsh(covs)
+    assert torch.allclose(ev, torch.linalg.eigvalsh(model64.segment_covariances_local).expand_as(ev), atol=1e-12)
+
+
+def test_clamp(model32):
+    p = model32.rest_pose(3) + 10.0
+    c = model32.clamp(p)
+    assert torch.equal(c[:, 6:], model32.upper[6:].expand(3, 21)) and torch.equal(c[:, :6], p[:, :6])
+
+
+def test_left_hand_mirrors_right():
+    right, left = HandModel(dtype=torch.float64), HandModel(side="left", dtype=torch.float64)
+    assert left.side == "left" and left.param_names == right.param_names
+    p = random_poses(right, 4, rot=0.0, trans=0.0)
+    mirror = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    assert torch.allclose(left.keypoints(p), right.keypoints(p) * mirror, atol=1e-12)
+    assert torch.equal(left.lower, right.lower) and torch.equal(left.upper, right.upper)
+
+
+def test_fit_keypoints_random_poses(model32):
+    """256 random in-limit poses from the rest pose with the palm at the keypoints' centroid (issue #2)."""
+    p = random_poses(model32, 256, seed=7, rot=0.5)
+    k = model32.keypoints(p)
+    init = model32.rest_pose(256)
+    init[:, :3] = k.mean(1)
+    fit, info = model32.fit_keypoints(k, init=init, return_info=True)
+    err = (model32.keypoints(fit) - k).norm(dim=-1).mean(-1)
+    assert (err < 0.5e-3).float().mean() >= 0.95
+    assert ((fit[:, 6:] >= model32.lower[6:]) & (fit[:, 6:] <= model32.upper[6:])).all()
+
+
+def test_fit_keypoints_batched_equals_singles(model64):
+    p = random_poses(model64, 4, seed=11)
+    k = model64.keypoints(p)
+    fit = model64.fit_keypoints(k)
+    for i in range(4):
+        assert torch.allclose(model64.fit_keypoints(k[i]), fit[i], atol=1e-7)
+
+
+def test_fit_keypoints_respects_limits(model64):
+    p = model64.rest_pose(2)
+    p[:, 6:] = model64.upper[6:] + 0.3  # out of range targets
+    k = model64._state(p, False).keypoints  # bypass clamping on purpose
+    fit = model64.fit_keypoints(k)
+    assert ((fit[:, 6:] >= model64.lower[6:] - 1e-12) & (fit[:, 6:] <= model64.upper[6:] + 1e-12)).all()
+
+
+def test_bad_input(model32):
+    with pytest.raises(ShapeError, match=r"\(\.\.\. 27\)"):
+        model32.keypoints(torch.zeros(3, 26))
+    with pytest.raises(NonFiniteError):
+        model32.keypoints(torch.full((27,), float("nan")))
+    with pytest.raises(DTypeError):
+        model32.keypoints(torch.zeros(27, dtype=torch.long))
+    with pytest.raises(DTypeError):
+        model32.keypoints(torch.zeros(27, dtype=torch.float64))
+    with pytest.raises(ShapeError):
+        model32.fit_keypoints(torch.zeros(4, 20, 3))
+    with pytest.raises(NonFiniteError):
+        model32.fit_keypoints(torch.full((21, 3), float("inf")))
+    assert issubclass(DeviceError, ValueError) and issubclass(ModelError, TorchhandError)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_mismatched_device(model32):
+    with pytest.raises(DeviceError):
+        model32.keypoints(torch.zeros(27, device="cuda"))
+
+
+def test_bad_urdf(tmp_path):
+    urdf = HandShape().to_urdf()
+    with pytest.raises(ModelError, match="not valid XML"):
+        HandModel.from_urdf("<robot")
+    with pytest.raises(ModelError, match="missing links"):
+        HandModel.from_urdf(urdf.replace('name="index_distal"', 'name="index_end"'))
+    with pytest.raises(ModelError, match="missing joints"):
+        HandModel.from_urdf(urdf.replace('name="ring_pip"', 'name="ring_pip2"'))
+    with pytest.raises(ModelError, match="cannot be read"):
+        HandModel.from_urdf(tmp_path / "nope.urdf")
+    path = tmp_path / "hand.urdf"
+    path.write_text(urdf)
+    assert HandModel.from_urdf(path).param_names == HandModel().param_names
+
+
+def test_to_moves_everything(model32):
+    m = HandModel().to(torch.float64)
+    assert m.chain.dtype == torch.float64 and m.lower.dtype == torch.float64
+    assert torch.allclose(m.keypoints(m.rest_pose()).float(), model32.keypoints(model32.rest_pose()), atol=1e-6)

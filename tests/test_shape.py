@@ -1,0 +1,83 @@
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchhand.errors import ModelError, ShapeError, TorchhandError
+from torchhand.model import HandModel
+from torchhand.shape import HandShape
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_committed_urdf_is_up_to_date():
+    for side in ("right", "left"):
+        assert (ROOT / "assets" / f"hand_{side}.urdf").read_text() == HandShape().to_urdf(side)
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_hand_urdf.py"), "--check"])
+    assert r.returncode == 0
+
+
+def test_default_is_adult_sized():
+    s = HandShape()
+    assert 0.175 < s.hand_length < 0.20
+    assert 0.075 < s.palm_width < 0.092
+
+
+def test_save_load_round_trip(tmp_path):
+    s = HandShape().scaled(1.1)
+    s.save(tmp_path / "hand.json")
+    assert HandShape.load(tmp_path / "hand.json") == s
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_unreadable_shape_file(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{ not json")
+    with pytest.raises(ModelError, match="cannot be read"):
+        HandShape.load(bad)
+    bad.write_text('{"format": "torchhand.shape", "lengths": [[1, 2]]}')
+    with pytest.raises(TorchhandError):
+        HandShape.load(bad)
+    with pytest.raises(ModelError):
+        HandShape.load(tmp_path / "missing.json")
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(ShapeError):
+        HandShape(lengths=((0.04, 0.03, 0.02),) * 4)
+    with pytest.raises(ModelError):
+        HandShape(palm_radius=-1.0)
+    with pytest.raises(ModelError):
+        HandShape().scaled(0.0)
+
+
+def test_scaled_scales_keypoints():
+    m1, m2 = (
+        HandModel(dtype=torch.float64),
+        HandModel.from_shape(HandShape().scaled(1.2), dtype=torch.float64),
+    )
+    p = m1.rest_pose()
+    p[6:] = m1.random_pose(generator=torch.Generator().manual_seed(0))[6:]
+    assert torch.allclose(m2.keypoints(p), 1.2 * m1.keypoints(p), atol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [0.8, 1.0, 1.2])
+def test_from_keypoints_reproduces_skeleton(scale, model64):
+    g = torch.Generator().manual_seed(int(scale * 10))
+    R = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))[0]
+    R = R * torch.det(R).sign()
+    k = model64.keypoints(model64.rest_pose()) * scale @ R.T + torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64)
+    shape = HandShape.from_keypoints(k)
+    m = HandModel.from_shape(shape, dtype=torch.float64)
+    fit = m.fit_keypoints(k)
+    err = (m.keypoints(fit) - k).norm(dim=-1).mean()
+    assert err < 1e-3
+
+
+def test_from_keypoints_bad_input():
+    with pytest.raises(ShapeError):
+        HandShape.from_keypoints(torch.zeros(20, 3))
+    with pytest.raises(ModelError):
+        HandShape.from_keypoints(torch.full((21, 3), float("nan")))

@@ -1,0 +1,285 @@
+"""The hand's kinematic description from URDF, and batched forward kinematics with analytic Jacobians.
+
+A URDF is parsed twice: by pytorch-kinematics (the chain whose forward kinematics we run) and here (the joint
+axes, limits and the solid geometry of each segment, which pytorch-kinematics does not expose). The palm pose
+(translation ``c`` and axis-angle ``omega``, world frame) is applied outside the chain, because
+pytorch-kinematics has no floating base.
+
+Pose layout ``(..., 27)``: ``[c (3), omega (3), theta (21)]``. Jacobians take the palm rotation as a local
+increment: ``R_palm <- R_palm exp(delta)``.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+
+from . import so3
+from .errors import ModelError
+from .shape import JOINT_NAMES, KEYPOINT_FRAMES, SEGMENT_NAMES, _rpy_to_matrix
+
+__all__ = ["Primitive", "HandDescription", "parse_urdf", "palm_transform", "point_jacobian"]
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """One solid of a segment: a cylinder (along its own z) or a box, placed in the segment's frame."""
+
+    segment: int
+    kind: str  # "cylinder" or "box"
+    T_link_prim: np.ndarray  # (4, 4)
+    size: tuple[float, ...]  # cylinder (radius, length); box (sx, sy, sz)
+
+    @property
+    def volume(self) -> float:
+        if self.kind == "cylinder":
+            r, L = self.size
+            return math.pi * r * r * L
+        return float(np.prod(self.size))
+
+    def moments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Centroid ``(3,)`` and covariance ``(3, 3)`` of the uniformly filled solid, in the segment frame."""
+        if self.kind == "cylinder":
+            r, L = self.size
+            local = np.diag([r * r / 4, r * r / 4, L * L / 12])
+        else:
+            local = np.diag(np.square(self.size) / 12.0)
+        R = self.T_link_prim[:3, :3]
+        return self.T_link_prim[:3, 3].copy(), R @ local @ R.T
+
+
+@dataclass
+class HandDescription:
+    """What the hand model needs from a URDF, checked: segments, joints, keypoint frames and solids."""
+
+    urdf: str
+    name: str
+    joint_names: tuple[str, ...]
+    joint_child: tuple[str, ...]
+    axes: np.ndarray  # (21, 3) in the child frame
+    lower: np.ndarray  # (21,)
+    upper: np.ndarray
+    primitives: tuple[Primitive, ...]
+    parent: dict[str, str]  # link -> parent link
+    joint_of_link: dict[str, str]  # link -> the joint that ends in it
+
+    def ancestors(self, link: str) -> list[str]:
+        """Links from ``link`` up to (excluding) the root."""
+        out = []
+        while link in self.parent:
+            out.append(link)
+            link = self.parent[link]
+        return out
+
+    def moving_joints(self, link: str) -> set[str]:
+        """Names of the revolute joints that move ``link``."""
+        return {self.joint_of_link[l] for l in self.ancestors(link)} & set(self.joint_names)
+
+    def segment_moments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Volume ``(16,)``, centroid ``(16, 3)`` and covariance ``(16, 3, 3)`` of each segment's solids.
+
+        The solids of one segment are assumed not to overlap; their moments combine by volume.
+        """
+        vol = np.zeros(16)
+        mean = np.zeros((16, 3))
+        second = np.zeros((16, 3, 3))
+        for p in self.primitives:
+            m, C = p.moments()
+            vol[p.segment] += p.volume
+            mean[p.segment] += p.volume * m
+            second[p.segment] += p.volume * (C + np.outer(m, m))
+        mean /= vol[:, None]
+        cov = second / vol[:, None, None] - mean[:, :, None] * mean[:, None, :]
+        return vol, mean, 0.5 * (cov + cov.transpose(0, 2, 1))
+
+
+def _floats(text: str | None, n: int, what: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in (text or "").split()]) if text is not None else np.zeros(n)
+    except ValueError as e:
+        raise ModelError(f"URDF: {what} is not a list of numbers: {text!r}") from e
+    if v.shape != (n,) or not np.isfinite(v).all():
+        raise ModelError(f"URDF: {what} should hold {n} finite numbers, got {text!r}")
+    return v
+
+
+def _origin(el) -> np.ndarray:
+    T = np.eye(4)
+    o = el.find("origin") if el is not None else None
+    if o is not None:
+        T[:3, :3] = _rpy_to_matrix(_floats(o.get("rpy", "0 0 0"), 3, "origin rpy"))
+        T[:3, 3] = _floats(o.get("xyz", "0 0 0"), 3, "origin xyz")
+    return T
+
+
+def parse_urdf(text: str) -> tuple[HandDescription, pk.Chain]:
+    """Check a hand URDF and load it with pytorch-kinematics.
+
+    Raises:
+        ModelError: the text is not XML, or lacks a segment link, a keypoint frame or one of the 21 joints,
+            a joint is not revolute or has no limits, the palm is not the root, or a segment has no solid.
+    """
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as e:
+        raise ModelError(f"URDF is not valid XML: {e}") from e
+    if root.tag != "robot":
+        raise ModelError(f"URDF: expected a <robot> root element, got <{root.tag}>")
+    links = {l.get("name"): l for l in root.findall("link")}
+    joints = {j.get("name"): j for j in root.findall("joint")}
+    missing_links = [n for n in SEGMENT_NAMES + KEYPOINT_FRAMES if n not in links]
+    if missing_links:
+        raise ModelError(f"URDF: missing links {missing_links}")
+    missing_joints = [n for n in JOINT_NAMES if n not in joints]
+    if missing_joints:
+        raise ModelError(f"URDF: missing joints {missing_joints}")
+    parent, joint_of_link, origin_of_link = {}, {}, {}
+    for name, j in joints.items():
+        p, c = j.find("parent"), j.find("child")
+        if p is None or c is None:
+            raise ModelError(f"URDF: joint {name!r} lacks a parent or child")
+        parent[c.get("link")] = p.get("link")
+        joint_of_link[c.get("link")] = name
+        origin_of_link[c.get("link")] = _origin(j)
+    roots = [l for l in links if l not in parent]
+    if roots != ["palm"]:
+        raise ModelError(f"URDF: the palm must be the only root link, got roots {roots}")
+    extra = [n for n, j in joints.items() if j.get("type") != "fixed" and n not in JOINT_NAMES]
+    if extra:
+        raise ModelError(f"URDF: unexpected movable joints {extra}; the hand has exactly {list(JOINT_NAMES)}")
+    axes, lower, upper, child = [], [], [], []
+    for n in JOINT_NAMES:
+        j = joints[n]
+        if j.get("type") != "revolute":
+            raise ModelError(f"URDF: joint {n!r} must be revolute, got {j.get('type')!r}")
+        a = _floats(j.find("axis").get("xyz") if j.find("axis") is not None else "1 0 0", 3, f"{n} axis")
+        if abs(np.linalg.norm(a) - 1) > 1e-6:
+            raise ModelError(f"URDF: joint {n!r} axis must be a unit vector, got {a.tolist()}")
+        lim = j.find("limit")
+        if lim is None or lim.get("lower") is None or lim.get("upper") is None:
+            raise ModelError(f"URDF: joint {n!r} needs <limit lower=... upper=...>")
+        lo, hi = float(lim.get("lower")), float(lim.get("upper"))
+        if not lo < hi:
+            raise ModelError(f"URDF: joint {n!r} has lower limit {lo} >= upper {hi}")
+        axes.append(a)
+        lower.append(lo)
+        upper.append(hi)
+        child.append(j.find("child").get("link"))
+    prims = []
+    for k, seg in enumerate(SEGMENT_NAMES):
+        for vis in links[seg].findall("visual"):
+            g = vis.find("geometry")
+            cyl = g.find("cylinder") if g is not None else None
+            box = g.find("box") if g is not None else None
+            if cyl is not None:
+                size = (float(cyl.get("radius")), float(cyl.get("length")))
+                prims.append(Primitive(k, "cylinder", _origin(vis), size))
+            elif box is not None:
+                prims.append(Primitive(k, "box", _origin(vis), tuple(_floats(box.get("size"), 3, "box size"))))
+        if not any(p.segment == k for p in prims):
+            raise ModelError(f"URDF: segment link {seg!r} has no cylinder or box geometry")
+        if any(min(p.size) <= 0 for p in prims if p.segment == k):
+            raise ModelError(f"URDF: segment link {seg!r} has a solid of non-positive size")
+    try:
+        chain = pk.build_chain_from_urdf(text)
+    except Exception as e:  # pytorch-kinematics raises bare exceptions on malformed input
+        raise ModelError(f"URDF could not be loaded by pytorch-kinematics: {e}") from e
+    if tuple(chain.get_joint_parameter_names()) != JOINT_NAMES:
+        # the chain orders joints depth-first; our pose layout fixes JOINT_NAMES order
+        raise ModelError(
+            f"URDF: joints must appear in the order {list(JOINT_NAMES)}, "
+            f"pytorch-kinematics read {chain.get_joint_parameter_names()}"
+        )
+    _restore_float64_offsets(chain, origin_of_link)
+    desc = HandDescription(
+        urdf=text,
+        name=root.get("name", "hand"),
+        joint_names=JOINT_NAMES,
+        joint_child=tuple(child),
+        axes=np.stack(axes),
+        lower=np.array(lower),
+        upper=np.array(upper),
+        primitives=tuple(prims),
+        parent=parent,
+        joint_of_link=joint_of_link,
+    )
+    return desc, chain
+
+
+def _restore_float64_offsets(chain: pk.Chain, origin_of_link: dict[str, np.ndarray]) -> None:
+    """Replace the chain's fixed joint offsets by float64 ones computed from the URDF text.
+
+    pytorch-kinematics 0.10 converts every ``rpy`` through float32 while parsing, so a float64 chain would
+    carry rotations that are orthonormal only to ~1e-8 and analytic Jacobians would disagree with autograd at
+    that level. The offsets are recomputed here and checked against the parsed ones.
+    """
+    offsets = torch.zeros(chain._num_frames, 4, 4, dtype=torch.float64)
+    for name, i in chain.frame_to_idx.items():
+        offsets[i] = torch.as_tensor(origin_of_link.get(name, np.eye(4)))
+    parsed = chain._static_offsets.to(torch.float64)
+    if (offsets - parsed).abs().max() > 1e-5:
+        raise ModelError("URDF: link origins are not supported; put every offset on the joints")
+    chain._static_offsets = offsets.to(chain.dtype)
+    chain._static_offsets_f64 = offsets
+
+
+def palm_transform(pose: torch.Tensor) -> torch.Tensor:
+    """World transform of the palm ``(B, 4, 4)`` from poses ``(B, 27)``."""
+    T = torch.zeros(*pose.shape[:-1], 4, 4, dtype=pose.dtype, device=pose.device)
+    T[..., :3, :3] = so3.exp(pose[..., 3:6])
+    T[..., :3, 3] = pose[..., :3]
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def moving_joint_table(moved_by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Compact form of an ``(M, 21)`` mask: joint indices ``(M, W)`` and validity ``(M, W)``, W = max count.
+
+    Padding entries point at a dummy joint 21.
+    """
+    counts = moved_by.sum(1).astype(int)
+    W = max(1, int(counts.max()))
+    idx = np.full((moved_by.shape[0], W), moved_by.shape[1], dtype=np.int64)
+    for m, row in enumerate(moved_by):
+        js = np.flatnonzero(row)
+        idx[m, : len(js)] = js
+    return idx, idx < moved_by.shape[1]
+
+
+def point_jacobian(
+    points: torch.Tensor,
+    joint_idx: torch.Tensor,
+    axes: torch.Tensor,
+    origins: torch.Tensor,
+    R_palm: torch.Tensor,
+    centre: torch.Tensor,
+) -> torch.Tensor:
+    """Jacobian ``(B, M, 3, 27)`` of world points attached to the hand.
+
+    Args:
+        points: ``(B, M, 3)`` world positions.
+        joint_idx: ``(M, W)`` indices of the joints that move each point (:func:`moving_joint_table`), padded
+            with the dummy index 21.
+        axes: ``(B, 21, 3)`` joint axes in world. origins: ``(B, 21, 3)`` points on the axes.
+        R_palm: ``(B, 3, 3)`` palm rotation. centre: ``(B, 3)`` palm centre.
+
+    For a revolute joint with world axis ``a`` through ``o``, ``dp/dtheta = a x (p - o)``; the palm
+    translation is the identity and the local rotation increment gives ``(R_palm e_k) x (p - c)``.
+    """
+    B, M, _ = points.shape
+    W = joint_idx.shape[1]
+    J = points.new_zeros(B, M, 3, 28)
+    J[..., :3] = torch.eye(3, dtype=points.dtype, device=points.device)
+    J[..., 3:6] = -so3.skew(points - centre[:, None, :]) @ R_palm[:, None]
+    pad = axes.new_zeros(B, 1, 3)
+    a = torch.cat([axes, pad], 1)[:, joint_idx]  # (B, M, W, 3); the dummy joint has a zero axis
+    o = torch.cat([origins, pad], 1)[:, joint_idx]
+    cross = torch.linalg.cross(a, points[:, :, None, :] - o, dim=-1)  # (B, M, W, 3)
+    index = (joint_idx + 6).expand(B, M, W)[:, :, None, :].expand(B, M, 3, W)
+    J.scatter_(-1, index, cross.transpose(-1, -2))
+    return J[..., :27]
