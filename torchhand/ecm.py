@@ -1,0 +1,165 @@
+"""The ECM loop: E-step, mixing-weight update, constrained M-step, per-element convergence."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .errors import ShapeError, check_same_device, check_tensor
+from .mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
+from .model import HandModel
+from .mstep import exact_m_step, paper_m_step, segment_shape
+
+__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights"]
+
+
+@dataclass
+class ECMConfig:
+    """Settings of :func:`ecm`.
+
+    Attributes:
+        method: ``"exact"`` or ``"paper"`` M-step.
+        max_iters: EM iteration cap per frame.
+        tol: convergence when the log-likelihood changes by less than ``tol`` per voxel ...
+        step_tol: ... and no pose parameter moved by more than ``step_tol`` (metres / radians).
+        m_iters: Gauss-Newton iterations inside one M-step.
+        outliers: add the uniform outlier component.
+        outlier_weight: its starting mixing weight.
+        weight_floor: a segment's weight never falls below this fraction of its volume share.
+        prior_weight: pull of the joint angles towards the frame's starting pose (per radian^2).
+        extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
+    """
+
+    method: str = "exact"
+    max_iters: int = 30
+    tol: float = 1e-3
+    step_tol: float = 2e-4
+    m_iters: int = 2
+    outliers: bool = True
+    outlier_weight: float = 0.05
+    weight_floor: float = 0.25
+    prior_weight: float = 1.0
+    extra_variance: float = 0.0
+
+    def __post_init__(self):
+        if self.method not in ("exact", "paper"):
+            raise ValueError(f"ECMConfig.method: expected 'exact' or 'paper', got {self.method!r}")
+
+
+@dataclass
+class ECMInfo:
+    """Per-frame outcome, all ``(B, ...)`` tensors: iterations, final log-likelihood, converged flags,
+    empty-frame flags and the mixing weights ``(B, K)`` (K = 17 with the outlier component)."""
+
+    iterations: torch.Tensor
+    loglik: torch.Tensor
+    converged: torch.Tensor
+    empty: torch.Tensor
+    weights: torch.Tensor
+
+
+def initial_log_weights(model: HandModel, batch: int, outliers: bool, outlier_weight: float = 0.05) -> torch.Tensor:
+    """Mixing weights proportional to the segments' volumes (and the outlier weight), as logs ``(B, K)``."""
+    v = model.segment_volumes / model.segment_volumes.sum()
+    if outliers:
+        v = torch.cat([v * (1 - outlier_weight), v.new_tensor([outlier_weight])])
+    return v.log().expand(batch, -1).clone()
+
+
+def _precisions(model: HandModel, R: torch.Tensor, extra_variance: float):
+    lam, U = segment_shape(model)
+    lam = lam + extra_variance
+    Q = R @ U
+    P = Q @ torch.diag_embed(1.0 / lam) @ Q.transpose(-1, -2)
+    logdet = lam.log().sum(-1).expand(R.shape[0], -1)
+    return P, logdet
+
+
+def ecm(
+    model: HandModel,
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    init: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    config: ECMConfig | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, ECMInfo]:
+    """Fit poses to voxel frames by ECM.
+
+    Args:
+        points: ``(B, N, 3)`` voxel centres; mask: ``(B, N)`` bool (padding False).
+        init: ``(B, 27)`` starting poses. log_weights: ``(B, K)`` starting log mixing weights (default: by
+            volume); K = 17 when ``config.outliers``.
+
+    Returns:
+        ``pose (B, 27)`` (within the joint limits), ``log_weights (B, K)`` to carry to the next frame, and an
+        :class:`ECMInfo`. A frame without voxels keeps its starting pose and is flagged ``empty``.
+    """
+    config = config or ECMConfig()
+    check_tensor(points, "B N 3", "points")
+    check_shape_mask(mask, points)
+    check_tensor(init, "B 27", "init")
+    check_same_device(points, mask, init, model.lower, names=("points", "mask", "init", "model"))
+    B = points.shape[0]
+    if init.shape[0] != B:
+        raise ShapeError(f"init: expected {B} poses like points, got {init.shape[0]}")
+    K = 17 if config.outliers else 16
+    if log_weights is None:
+        log_weights = initial_log_weights(model, B, config.outliers, config.outlier_weight)
+    elif log_weights.shape != (B, K):
+        raise ShapeError(f"log_weights: expected shape ({B}, {K}), got {tuple(log_weights.shape)}")
+    mask = mask.bool()
+    n_valid = mask.sum(1)
+    empty = n_valid == 0
+    # centre each frame for numerical range (float32 quadratic forms); poses are shifted accordingly
+    centre = (points * mask[..., None]).sum(1) / n_valid.clamp(min=1)[:, None]
+    pts = (points - centre[:, None]) * mask[..., None]
+    pose = model.clamp(init.clone())
+    pose[:, :3] = pose[:, :3] - centre
+    prior_pose = pose.clone()
+    olog = outlier_log_density(pts, mask) if config.outliers else None
+    feats = _features(pts)
+    floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
+    if config.outliers:
+        floor[-1] = 1e-3
+    done = empty.clone()
+    converged = torch.zeros(B, dtype=torch.bool, device=points.device)
+    iters = torch.zeros(B, dtype=torch.long, device=points.device)
+    loglik = torch.full((B,), -math.inf, dtype=points.dtype, device=points.device)
+    m_step = exact_m_step if config.method == "exact" else paper_m_step
+    for _ in range(config.max_iters):
+        st = model._state(pose, False)
+        P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+        resp, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
+        stats = _statistics_kn(feats, resp)
+        new_lw = update_log_weights(resp.sum(-1), floor)
+        if config.method == "exact":
+            new_pose, _ = m_step(
+                model, pose, stats, prior_pose, config.prior_weight, config.m_iters, config.extra_variance
+            )
+        else:
+            new_pose, _ = m_step(model, pose, stats, prior_pose, config.prior_weight, config.m_iters)
+        active = ~done
+        iters = iters + active.long()
+        step = (new_pose - pose).abs().amax(-1)
+        dll = (ll - loglik).abs() / n_valid.clamp(min=1)
+        conv = active & (dll < config.tol) & (step < config.step_tol)
+        pose = torch.where(active[:, None], new_pose, pose)
+        log_weights = torch.where(active[:, None], new_lw, log_weights)
+        loglik = torch.where(active, ll, loglik)
+        converged = converged | conv
+        done = done | conv
+        if bool(done.all()):
+            break
+    pose[:, :3] = pose[:, :3] + centre
+    pose = torch.where(empty[:, None], model.clamp(init), pose)
+    loglik = torch.where(empty, torch.zeros_like(loglik), loglik)
+    info = ECMInfo(iters, loglik, converged & ~empty, empty, log_weights.exp())
+    return pose, log_weights, info
+
+
+def check_shape_mask(mask: torch.Tensor, points: torch.Tensor) -> None:
+    if not isinstance(mask, torch.Tensor) or mask.shape != points.shape[:2]:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ShapeError(f"mask: expected shape {tuple(points.shape[:2])} matching points, got {got}")

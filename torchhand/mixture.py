@@ -1,0 +1,155 @@
+"""The observation model: a mixture of the 16 segment Gaussians (plus an optional uniform outlier component).
+
+Pure tensor functions: log-densities, the E-step (responsibilities in log space, padding masked), the
+component sufficient statistics, and the mixing-weight update with a floor.
+
+Shapes: B frames, N voxels (padded, with ``mask (B, N)``), K components (16 segments, 17 with the outlier).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+__all__ = [
+    "Statistics",
+    "quadratic_features",
+    "log_gaussians",
+    "e_step",
+    "sufficient_statistics",
+    "update_log_weights",
+    "outlier_log_density",
+]
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def quadratic_features(x: torch.Tensor) -> torch.Tensor:
+    """``(..., 3) -> (..., 6)``: ``[xx, yy, zz, xy, xz, yz]``."""
+    a, b, c = x.unbind(-1)
+    return torch.stack([a * a, b * b, c * c, a * b, a * c, b * c], -1)
+
+
+def _sym_from6(v: torch.Tensor) -> torch.Tensor:
+    xx, yy, zz, xy, xz, yz = v.unbind(-1)
+    return torch.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz], -1).reshape(*v.shape[:-1], 3, 3)
+
+
+def log_gaussians(
+    points: torch.Tensor, means: torch.Tensor, precisions: torch.Tensor, logdets: torch.Tensor
+) -> torch.Tensor:
+    """Log-densities ``(B, N, K)`` of ``points (B, N, 3)`` under Gaussians ``means (B, K, 3)``,
+    ``precisions (B, K, 3, 3)`` (inverse covariances) and ``logdets (B, K)`` (log det of the covariances).
+
+    The quadratic form is expanded so that all components are one batched matmul:
+    ``d^T P d = [x x^T, x, 1] . [P, -2 P mu, mu^T P mu]``. Callers should centre the points (subtract a
+    per-frame centroid from points and means) to keep float32 cancellation small. The result is a transposed
+    view of a ``(B, K, N)`` tensor (the layout the reductions over K are fastest in).
+    """
+    return _log_gaussians_kn(_features(points), means, precisions, logdets).transpose(1, 2)
+
+
+def _features(points: torch.Tensor) -> torch.Tensor:
+    """``(B, N, 3) -> (B, N, 10)``: ``[xx, yy, zz, xy, xz, yz, x, y, z, 1]``."""
+    return torch.cat([quadratic_features(points), points, torch.ones_like(points[..., :1])], -1)
+
+
+def _log_gaussians_kn(feats, means, precisions, logdets) -> torch.Tensor:
+    P = precisions
+    Pmu = (P @ means[..., None]).squeeze(-1)  # (B, K, 3)
+    coef = torch.cat(
+        [
+            -0.5 * torch.stack([P[..., 0, 0], P[..., 1, 1], P[..., 2, 2]], -1),
+            -torch.stack([P[..., 0, 1], P[..., 0, 2], P[..., 1, 2]], -1),
+            Pmu,
+            -0.5 * ((means * Pmu).sum(-1, keepdim=True) + logdets[..., None] + 3 * _LOG_2PI),
+        ],
+        -1,
+    )  # (B, K, 10)
+    return coef @ feats.transpose(1, 2)  # (B, K, N)
+
+
+def outlier_log_density(points: torch.Tensor, mask: torch.Tensor, margin: float = 0.01) -> torch.Tensor:
+    """Log of a uniform density ``(B,)`` over each frame's voxel bounding box, grown by ``margin`` metres."""
+    big = torch.finfo(points.dtype).max
+    lo = torch.where(mask[..., None], points, big).amin(1)
+    hi = torch.where(mask[..., None], points, -big).amax(1)
+    extent = (hi - lo).clamp(min=0) + 2 * margin
+    extent = torch.where(mask.any(1, keepdim=True), extent, torch.full_like(extent, 2 * margin))
+    return -torch.log(extent).sum(-1)
+
+
+def e_step(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    means: torch.Tensor,
+    precisions: torch.Tensor,
+    logdets: torch.Tensor,
+    log_weights: torch.Tensor,
+    outlier_logdensity: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Responsibilities and log-likelihood.
+
+    Args:
+        points: ``(B, N, 3)``, mask: ``(B, N)`` bool. means, precisions, logdets: the 16 Gaussians.
+        log_weights: ``(B, K)`` log mixing weights, K = 16, or 17 with the outlier component last.
+        outlier_logdensity: ``(B,)`` log density of the uniform outlier component (needed when K = 17).
+
+    Returns:
+        responsibilities ``(B, N, K)`` (rows of padded voxels are zero) and the log-likelihood ``(B,)``
+        summed over the valid voxels.
+    """
+    resp, loglik = _e_step_kn(_features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity)
+    return resp.transpose(1, 2), loglik
+
+
+def _e_step_kn(feats, mask, means, precisions, logdets, log_weights, outlier_logdensity):
+    logp = _log_gaussians_kn(feats, means, precisions, logdets) + log_weights[:, :16, None]  # (B, K, N)
+    if log_weights.shape[-1] == 17:
+        if outlier_logdensity is None:
+            raise ValueError("e_step: 17 weights need outlier_logdensity")
+        out = (outlier_logdensity + log_weights[:, 16])[:, None, None].expand(-1, 1, logp.shape[-1])
+        logp = torch.cat([logp, out], 1)
+    top = logp.amax(1, keepdim=True)
+    p = torch.exp((logp - top).clamp(min=-80.0))  # clamped: keeps exp out of slow float32 denormals
+    total = p.sum(1, keepdim=True)
+    resp = p * (mask[:, None, :] / total)
+    loglik = ((top + total.log()).squeeze(1) * mask).sum(-1)
+    return resp, loglik
+
+
+@dataclass
+class Statistics:
+    """Sufficient statistics of the 16 segment components.
+
+    Attributes: counts ``(B, K)`` (sum of responsibilities), means ``(B, K, 3)`` (weighted means),
+    scatter ``(B, K, 3, 3)`` (weighted scatter about the weighted mean, not divided by the count).
+    """
+
+    counts: torch.Tensor
+    means: torch.Tensor
+    scatter: torch.Tensor
+
+
+def sufficient_statistics(points: torch.Tensor, resp: torch.Tensor, eps: float = 1e-9) -> Statistics:
+    """Counts, weighted means and scatter of the first 16 components from ``resp (B, N, K)``."""
+    return _statistics_kn(_features(points), resp.transpose(1, 2)[:, :16], eps)
+
+
+def _statistics_kn(feats: torch.Tensor, resp_kn: torch.Tensor, eps: float = 1e-9) -> Statistics:
+    m = resp_kn[:, :16] @ feats  # (B, K, 10): second moments, first moments, counts in one matmul
+    counts = m[..., 9]
+    means = m[..., 6:9] / counts.clamp(min=eps)[..., None]
+    scatter = _sym_from6(m[..., :6]) - counts[..., None, None] * means[..., :, None] * means[..., None, :]
+    scatter = 0.5 * (scatter + scatter.transpose(-1, -2))
+    return Statistics(counts, means, scatter)
+
+
+def update_log_weights(counts: torch.Tensor, floor: torch.Tensor | float) -> torch.Tensor:
+    """Mixing weights from component counts ``(B, K)``, each at least ``floor`` (``(K,)`` or a number),
+    renormalised; returned as logs."""
+    total = counts.sum(-1, keepdim=True).clamp(min=1e-12)
+    w = torch.maximum(counts / total, torch.as_tensor(floor, dtype=counts.dtype, device=counts.device))
+    return torch.log(w / w.sum(-1, keepdim=True))

@@ -1,0 +1,508 @@
+"""Simulated voxel hands: solid cylinders filled with the voxel centres of a regular world grid.
+
+This is the simulation protocol of the paper (section 5): the posed hand is a set of solid cylinders (fingers
+and palm), and every voxel centre that falls inside one of them is an observation. The grid is fixed in the
+world: voxel centres sit at integer multiples of ``voxel_size`` along each axis, so a voxel shared by two
+overlapping cylinders is one voxel.
+
+Realism options are separate plain functions on the padded voxel set ``(points, mask, labels)``, each seeded
+by a ``torch.Generator``:
+
+- :func:`jitter` moves every voxel by Gaussian noise,
+- :func:`add_outliers` scatters clutter points (label -1) in each frame's bounding box,
+- :func:`drop_voxels` removes a missing part (a ball) or drops voxels independently.
+
+:func:`segment_moments` gives the per-label sample mean and covariance of a voxel set, and
+:func:`cylinder_moments` the analytic covariance of a uniformly filled cylinder, so that voxel moments can be
+compared with the Gaussian shapes of the hand model.
+
+Shapes: B batch, P primitives (cylinders), N voxels (padded), K segments. Every voxel set is padded across the
+batch: ``points (B, N, 3)``, ``mask (B, N)`` bool, ``labels (B, N)`` long; padded entries have ``mask`` False,
+zero points and label -1, and the functions here return the valid voxels of each frame first.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchhand.errors import (
+    DTypeError,
+    ShapeError,
+    TorchhandError,
+    check_same_device,
+    check_shape,
+    check_tensor,
+)
+
+__all__ = [
+    "fill_cylinders",
+    "jitter",
+    "add_outliers",
+    "drop_voxels",
+    "segment_moments",
+    "cylinder_moments",
+]
+
+# Voxel centres within this fraction of a voxel outside a cylinder's surface still count as inside, so that
+# centres lying exactly on a surface (axis-aligned cylinders that start on a grid point) are counted the same
+# way on every device and dtype instead of by round-off.
+_BOUNDARY_TOL = 1e-3
+
+
+def fill_cylinders(
+    start: torch.Tensor,
+    end: torch.Tensor,
+    radius: torch.Tensor,
+    labels: torch.Tensor,
+    voxel_size: float = 0.003,
+    valid: torch.Tensor | None = None,
+    chunk_size: int = 1 << 19,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Voxel centres of a fixed world grid that lie inside at least one solid cylinder.
+
+    A cylinder ``p`` of frame ``b`` is the flat-capped solid around the segment from ``start[b, p]`` to
+    ``end[b, p]``: a point ``x`` is inside when its axial coordinate ``t = (x - start) . d`` (``d`` the unit
+    axis) lies in ``[0, length]`` and its distance to the axis is at most ``radius``. Voxel centres are
+    the points ``voxel_size * (i, j, k)`` for integers ``i, j, k``; a centre inside several cylinders appears
+    once, with the label of the lowest-index cylinder that contains it. Within a frame the voxels are
+    ordered by their grid index (x, then y, then z).
+
+    Each cylinder is scanned in grid columns of its axis-aligned bounding box; the voxels of a column that lie
+    inside form one interval, solved in closed form, so only inside voxels are enumerated. Columns are
+    processed in chunks that produce at most ``chunk_size`` voxels, so the working memory is one chunk plus
+    the voxels found (a small multiple of the output), whatever the batch size. Centres within 0.1% of a
+    voxel outside a surface count as inside, so that centres exactly on a surface are counted the same way
+    on every device and dtype.
+
+    Args:
+        start: ``(B, P, 3)`` first cap centres, in metres (float; sets dtype and device of the outputs).
+        end: ``(B, P, 3)`` second cap centres.
+        radius: ``(P,)`` or ``(B, P)`` radii, non-negative.
+        labels: ``(P,)`` integer label of each cylinder (for example its segment index; several cylinders
+            may share one label).
+        voxel_size: grid spacing in metres.
+        valid: optional ``(P,)`` or ``(B, P)`` bool; cylinders marked False are left out. Cylinders of zero
+            length hold no voxels.
+        chunk_size: bound on the number of voxels produced per chunk.
+
+    Returns:
+        points: ``(B, N, 3)`` voxel centres, N the largest voxel count of the batch, padded with zeros.
+        mask: ``(B, N)`` bool, True for real voxels (they come first in each frame).
+        labels: ``(B, N)`` long, the label of the first cylinder containing each voxel, -1 for padding.
+
+    Raises:
+        ShapeError, DTypeError, NonFiniteError: for malformed inputs.
+        TorchhandError: for a non-positive ``voxel_size``, a negative radius or a non-positive ``chunk_size``.
+    """
+    bound = check_tensor(start, "B P 3", "start")
+    B, P = bound["B"], bound["P"]
+    check_tensor(end, f"{B} {P} 3", "end")
+    check_same_device(start, end, radius, labels, names=("start", "end", "radius", "labels"))
+    if radius.dim() == 1:
+        check_tensor(radius, f"{P}", "radius")
+    else:
+        check_tensor(radius, f"{B} {P}", "radius")
+    check_shape(labels, f"{P}", "labels")
+    if labels.is_floating_point() or labels.is_complex() or labels.dtype == torch.bool:
+        raise DTypeError(f"labels: expected an integer tensor, got {labels.dtype}")
+    if not voxel_size > 0:
+        raise TorchhandError(f"voxel_size: expected a positive number, got {voxel_size}")
+    if chunk_size < 1:
+        raise TorchhandError(f"chunk_size: expected a positive integer, got {chunk_size}")
+    if bool((radius < 0).any()):
+        raise TorchhandError(f"radius: expected non-negative radii, got minimum {float(radius.min())}")
+    dtype, device = start.dtype, start.device
+    start, end = start.detach(), end.detach()  # voxel centres are grid points: nothing to differentiate
+    r = radius.detach().to(dtype).expand(B, P)
+    axis = end - start
+    length = torch.linalg.vector_norm(axis, dim=-1)  # (B, P)
+    use = length > 0
+    if valid is not None:
+        if valid.dtype != torch.bool:
+            raise DTypeError(f"valid: expected a bool tensor, got {valid.dtype}")
+        if valid.dim() == 1:
+            check_shape(valid, f"{P}", "valid")
+        else:
+            check_shape(valid, f"{B} {P}", "valid")
+        use = use & valid.to(device).expand(B, P)
+    d = axis / length.clamp_min(torch.finfo(dtype).tiny).unsqueeze(-1)
+
+    vs = float(voxel_size)
+    tol = _BOUNDARY_TOL * vs
+    # Half extent of the cap discs along each world axis: r * sqrt(1 - d_i^2).
+    disc = (r + tol).unsqueeze(-1) * (1 - d * d).clamp_min(0).sqrt()
+    lo = torch.ceil((torch.minimum(start, end) - disc - tol) / vs).long()  # first grid index in the box
+    hi = torch.floor((torch.maximum(start, end) + disc + tol) / vs).long()  # last grid index in the box
+    dims = (hi - lo + 1).clamp_min(0)  # (B, P, 3)
+
+    # Each cylinder is scanned in grid columns along the world axis a most oblique to its own axis
+    # (smallest |d_a|, so 1 - d_a^2 >= 2/3); the voxels of a column inside the cylinder form one interval
+    # that is solved in closed form, so only voxels that are inside are ever enumerated.
+    col_axis = d.abs().argmin(-1)  # (B, P)
+    ax_u = torch.where(col_axis == 0, 1, 0)
+    ax_w = torch.where(col_axis == 2, 1, 2)
+    dims_u = dims.gather(-1, ax_u.unsqueeze(-1)).squeeze(-1)
+    dims_w = dims.gather(-1, ax_w.unsqueeze(-1)).squeeze(-1)
+    depth = dims.gather(-1, col_axis.unsqueeze(-1)).squeeze(-1)
+    ncol = torch.where(use, dims_u * dims_w, 0).reshape(-1)  # (B*P,)
+
+    ints = torch.cat(
+        [lo, dims_w.unsqueeze(-1), ax_u.unsqueeze(-1), ax_w.unsqueeze(-1), col_axis.unsqueeze(-1)], dim=-1
+    ).reshape(B * P, 7)
+    floats = torch.cat([start, d, length.unsqueeze(-1), r.unsqueeze(-1)], dim=-1).reshape(B * P, 8)
+    cum = ncol.cumsum(0)
+    total = int(cum[-1]) if cum.numel() else 0
+    max_depth = int(torch.where(use, depth, 0).max()) if use.numel() else 0
+    step = max(1, chunk_size // max(1, max_depth))
+
+    kept_idx, kept_cyl = [], []
+    for s0 in range(0, total, step):
+        flat = torch.arange(s0, min(s0 + step, total), device=device)
+        cyl = torch.searchsorted(cum, flat, right=True)
+        local = flat - (cum - ncol).index_select(0, cyl)
+        g = ints.index_select(0, cyl)
+        c = floats.index_select(0, cyl)
+        iu = local // g[:, 3]
+        iw = local % g[:, 3]
+        base = g[:, :3].clone()
+        base.scatter_add_(1, g[:, 4:5], iu.unsqueeze(1))
+        base.scatter_add_(1, g[:, 5:6], iw.unsqueeze(1))
+        a_col = g[:, 6:7]
+        v0 = base.to(dtype) * vs - c[:, 0:3]  # column origin at the box's first voxel: v0 stays small
+        dd = c[:, 3:6]
+        d_a = dd.gather(1, a_col).squeeze(1)
+        t0 = (v0 * dd).sum(-1)
+        # Point v0 + s e_a (s from the column origin): axial t0 + s d_a, squared radial A s^2 + 2 Bq s + Cq.
+        A = 1 - d_a * d_a
+        Bq = v0.gather(1, a_col).squeeze(1) - t0 * d_a
+        Cq = (v0 * v0).sum(-1) - t0 * t0
+        rr = c[:, 7] + tol
+        disc_q = Bq * Bq - A * (Cq - rr * rr)
+        root = disc_q.clamp_min(0).sqrt()
+        s_lo = (-Bq - root) / A
+        s_hi = (-Bq + root) / A
+        slope = torch.where(d_a.abs() > 0, d_a, 1.0)
+        c1 = (-tol - t0) / slope
+        c2 = (c[:, 6] + tol - t0) / slope
+        flat_cap = d_a.abs() > 0
+        s_lo = torch.where(flat_cap, torch.maximum(s_lo, torch.minimum(c1, c2)), s_lo)
+        s_hi = torch.where(flat_cap, torch.minimum(s_hi, torch.maximum(c1, c2)), s_hi)
+        k_lo = torch.ceil(s_lo / vs).long().clamp_min(0)  # offsets from the column origin
+        k_hi = torch.floor(s_hi / vs).long().clamp_max(max_depth)
+        ok = (disc_q >= 0) & (flat_cap | ((t0 >= -tol) & (t0 <= c[:, 6] + tol)))
+        count = torch.where(ok, (k_hi - k_lo + 1).clamp_min(0), 0)
+        nz = count > 0
+        count, k_lo, base, cyl, a_col = count[nz], k_lo[nz], base[nz], cyl[nz], a_col[nz]
+        col = torch.repeat_interleave(torch.arange(count.numel(), device=device), count)
+        off = torch.arange(col.numel(), device=device) - (count.cumsum(0) - count).index_select(0, col)
+        idx = base.index_select(0, col)
+        idx.scatter_add_(1, a_col.index_select(0, col), (k_lo.index_select(0, col) + off).unsqueeze(1))
+        kept_idx.append(idx)
+        kept_cyl.append(cyl.index_select(0, col))
+
+    if kept_idx:
+        idx = torch.cat(kept_idx)
+        cyl = torch.cat(kept_cyl)
+    else:
+        idx = torch.zeros(0, 3, dtype=torch.long, device=device)
+        cyl = torch.zeros(0, dtype=torch.long, device=device)
+    batch = cyl // P
+    # Candidates come in order of flat cylinder index (b * P + p), so after a stable sort by (batch, grid
+    # index) the first of each run of equal keys is the lowest-index cylinder containing that voxel.
+    order = _lexsort_stable(batch, idx)
+    if order.numel() > 1:
+        b_s, i_s = batch[order], idx[order]
+        first = torch.ones_like(order, dtype=torch.bool)
+        first[1:] = (b_s[1:] != b_s[:-1]) | (i_s[1:] != i_s[:-1]).any(-1)
+        order = order[first]
+    batch, idx, cyl = batch[order], idx[order], cyl[order]
+
+    n = torch.bincount(batch, minlength=B)
+    N = int(n.max()) if B > 0 and batch.numel() else 0
+    pos = torch.arange(batch.numel(), device=device) - (n.cumsum(0) - n)[batch]
+    points = torch.zeros(B, N, 3, dtype=dtype, device=device)
+    mask = torch.zeros(B, N, dtype=torch.bool, device=device)
+    out_labels = torch.full((B, N), -1, dtype=torch.long, device=device)
+    points[batch, pos] = idx.to(dtype) * vs
+    mask[batch, pos] = True
+    out_labels[batch, pos] = labels.long()[cyl % P]
+    return points, mask, out_labels
+
+
+def _lexsort_stable(batch: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Stable permutation sorting rows by ``(batch, idx[:, 0], idx[:, 1], idx[:, 2])``.
+
+    One sort of a packed int64 key when the ranges fit in 62 bits (always for hands), else a stable
+    least-significant-first radix of four sorts.
+    """
+    if idx.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=idx.device)
+    rel = idx - idx.min(0).values
+    ext = [int(e) + 1 for e in rel.max(0).values.tolist()]
+    nb = int(batch.max()) + 1
+    if nb * ext[0] * ext[1] * ext[2] < (1 << 62):
+        key = ((batch * ext[0] + rel[:, 0]) * ext[1] + rel[:, 1]) * ext[2] + rel[:, 2]
+        return torch.sort(key, stable=True).indices
+    order = torch.arange(idx.shape[0], device=idx.device)
+    for col in (rel[:, 2], rel[:, 1], rel[:, 0], batch):
+        order = order[torch.sort(col[order], stable=True).indices]
+    return order
+
+
+def _check_voxel_set(points: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:
+    bound = check_tensor(points, "B N 3", "points")
+    B, N = bound["B"], bound["N"]
+    check_shape(mask, f"{B} {N}", "mask")
+    check_shape(labels, f"{B} {N}", "labels")
+    if mask.dtype != torch.bool:
+        raise DTypeError(f"mask: expected a bool tensor, got {mask.dtype}")
+    if labels.is_floating_point() or labels.is_complex() or labels.dtype == torch.bool:
+        raise DTypeError(f"labels: expected an integer tensor, got {labels.dtype}")
+    check_same_device(points, mask, labels, names=("points", "mask", "labels"))
+    return B, N
+
+
+def _repack(
+    points: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Move the valid entries of each frame first (keeping their order) and trim N to the largest count."""
+    order = torch.sort((~mask).to(torch.uint8), dim=1, stable=True).indices
+    n_max = int(mask.sum(1).max()) if mask.shape[0] > 0 else 0
+    order = order[:, :n_max]
+    mask = mask.gather(1, order)
+    points = points.gather(1, order.unsqueeze(-1).expand(-1, -1, 3)) * mask.unsqueeze(-1)
+    labels = torch.where(mask, labels.long().gather(1, order), -1)
+    return points, mask, labels
+
+
+def _random(kind: str, shape: tuple[int, ...], generator: torch.Generator | None, like: torch.Tensor) -> torch.Tensor:
+    """Uniform or normal samples drawn on the generator's device (CPU by default), moved to ``like``."""
+    gen_device = generator.device if generator is not None else like.device
+    fn = torch.randn if kind == "normal" else torch.rand
+    return fn(shape, generator=generator, device=gen_device, dtype=like.dtype).to(like.device)
+
+
+def jitter(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    labels: torch.Tensor,
+    sigma: float,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Add isotropic Gaussian noise of standard deviation ``sigma`` (metres) to every valid voxel.
+
+    Args:
+        points: ``(B, N, 3)`` voxel positions.
+        mask: ``(B, N)`` bool.
+        labels: ``(B, N)`` integer labels (kept).
+        sigma: noise standard deviation, non-negative.
+        generator: seeds the noise (samples are drawn on its device, then moved to ``points``).
+
+    Returns:
+        ``(points, mask, labels)`` repacked; padded entries stay zero.
+    """
+    _check_voxel_set(points, mask, labels)
+    if not sigma >= 0:
+        raise TorchhandError(f"sigma: expected a non-negative number, got {sigma}")
+    noise = _random("normal", tuple(points.shape), generator, points)
+    points = points + sigma * noise * mask.unsqueeze(-1)
+    return _repack(points, mask, labels)
+
+
+def add_outliers(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    labels: torch.Tensor,
+    fraction: float,
+    box: tuple[torch.Tensor, torch.Tensor] | None = None,
+    margin: float = 0.01,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Add ``round(fraction * n)`` uniformly scattered clutter points to each frame of ``n`` voxels.
+
+    The clutter is uniform in ``box`` when given, else in the axis-aligned bounding box of each frame's valid
+    voxels grown by ``margin`` on every side. It gets label -1 and ``mask`` True, and follows the frame's
+    voxels.
+
+    Args:
+        points: ``(B, N, 3)`` voxel positions.
+        mask: ``(B, N)`` bool.
+        labels: ``(B, N)`` integer labels.
+        fraction: number of outliers per voxel, non-negative.
+        box: optional ``(lo, hi)``, each ``(3,)`` or ``(B, 3)``: corners of the clutter box in metres.
+        margin: growth of the default box, in metres.
+        generator: seeds the clutter positions.
+
+    Returns:
+        ``(points, mask, labels)`` with ``N' = max(n + round(fraction * n))`` entries, valid first.
+    """
+    B, _ = _check_voxel_set(points, mask, labels)
+    if not fraction >= 0:
+        raise TorchhandError(f"fraction: expected a non-negative number, got {fraction}")
+    points, mask, labels = _repack(points, mask, labels)
+    n = mask.sum(1)
+    m = torch.floor(n.to(torch.float64) * fraction + 0.5).long()
+    if box is None:
+        big = torch.finfo(points.dtype).max
+        lo = torch.where(mask.unsqueeze(-1), points, big).amin(1) - margin
+        hi = torch.where(mask.unsqueeze(-1), points, -big).amax(1) + margin
+        m = torch.where(n > 0, m, 0)
+    else:
+        lo, hi = box
+        for name, corner in (("box[0]", lo), ("box[1]", hi)):
+            check_tensor(corner, "... 3", name)
+            if corner.dim() > 2 or (corner.dim() == 2 and corner.shape[0] not in (1, B)):
+                raise ShapeError(f"{name}: expected shape (3) or ({B} 3), got {tuple(corner.shape)}")
+        lo = lo.to(points).expand(B, 3)
+        hi = hi.to(points).expand(B, 3)
+    m_max = int(m.max()) if B > 0 else 0
+    n_new = int((n + m).max()) if B > 0 else 0
+    N = points.shape[1]
+    pad = n_new - N
+    points = torch.cat([points, points.new_zeros(B, pad, 3)], 1)
+    mask = torch.cat([mask, mask.new_zeros(B, pad)], 1)
+    labels = torch.cat([labels, labels.new_full((B, pad), -1)], 1)
+    if m_max > 0:
+        u = _random("uniform", (B, m_max, 3), generator, points)
+        clutter = lo.unsqueeze(1) + u * (hi - lo).unsqueeze(1)
+        j = torch.arange(m_max, device=points.device)
+        sel = j.unsqueeze(0) < m.unsqueeze(1)  # (B, m_max)
+        b_idx = torch.arange(B, device=points.device).unsqueeze(1).expand(B, m_max)[sel]
+        pos = (n.unsqueeze(1) + j.unsqueeze(0))[sel]
+        points[b_idx, pos] = clutter[sel]
+        mask[b_idx, pos] = True
+        labels[b_idx, pos] = -1
+    return points, mask, labels
+
+
+def drop_voxels(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    labels: torch.Tensor,
+    fraction: float,
+    mode: str = "region",
+    radius: float | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Remove about ``fraction`` of each frame's voxels.
+
+    ``mode="random"`` drops every voxel independently with probability ``fraction``. ``mode="region"`` cuts
+    out missing parts: balls around random voxels. With ``radius=None`` one ball around one random voxel
+    takes the ``round(fraction * n)`` nearest voxels (and any tied at the same distance); with a ``radius`` in
+    metres, balls of that radius around random remaining voxels are removed until at least
+    ``round(fraction * n)`` voxels are gone.
+
+    Args:
+        points: ``(B, N, 3)`` voxel positions.
+        mask: ``(B, N)`` bool.
+        labels: ``(B, N)`` integer labels.
+        fraction: in ``[0, 1]``.
+        mode: ``"region"`` or ``"random"``.
+        radius: ball radius for ``mode="region"``, or None for one ball sized to ``fraction``.
+        generator: seeds the choice of voxels.
+
+    Returns:
+        ``(points, mask, labels)`` repacked, the kept voxels first in their original order.
+    """
+    B, N = _check_voxel_set(points, mask, labels)
+    if not 0 <= fraction <= 1:
+        raise TorchhandError(f"fraction: expected a number in [0, 1], got {fraction}")
+    if mode not in ("region", "random"):
+        raise TorchhandError(f"mode: expected 'region' or 'random', got {mode!r}")
+    if radius is not None and not radius > 0:
+        raise TorchhandError(f"radius: expected a positive number or None, got {radius}")
+    if mode == "random":
+        keep = mask & (_random("uniform", (B, N), generator, points) >= fraction)
+        return _repack(points, keep, labels)
+
+    n = mask.sum(1)
+    target = torch.floor(n.to(torch.float64) * fraction + 0.5).long()
+    keep = mask.clone()
+    if radius is None:
+        seed = _pick(keep, generator, points)
+        dist = torch.linalg.vector_norm(points - seed.unsqueeze(1), dim=-1)
+        dist = torch.where(keep, dist, torch.inf)
+        ranked = torch.sort(dist, dim=1).values
+        kth = ranked.gather(1, (target - 1).clamp_min(0).unsqueeze(1))  # (B, 1)
+        drop = keep & (dist <= kth) & (target > 0).unsqueeze(1)
+        keep = keep & ~drop
+    else:
+        removed = torch.zeros_like(n)
+        while True:
+            todo = (removed < target) & keep.any(1)
+            if not bool(todo.any()):
+                break
+            seed = _pick(keep, generator, points)
+            dist = torch.linalg.vector_norm(points - seed.unsqueeze(1), dim=-1)
+            drop = keep & (dist <= radius) & todo.unsqueeze(1)
+            drop |= keep & todo.unsqueeze(1) & (dist == 0)  # the seed itself, whatever the radius
+            removed = removed + drop.sum(1)
+            keep = keep & ~drop
+    return _repack(points, keep, labels)
+
+
+def _pick(keep: torch.Tensor, generator: torch.Generator | None, points: torch.Tensor) -> torch.Tensor:
+    """One uniformly chosen valid point per frame, ``(B, 3)`` (arbitrary for frames with none)."""
+    u = _random("uniform", tuple(keep.shape), generator, points)
+    j = torch.where(keep, u, -1.0).argmax(1)
+    return points.gather(1, j.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1)
+
+
+def segment_moments(
+    points: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor, num_segments: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-label voxel count, sample mean and covariance.
+
+    The covariance is the maximum-likelihood one (divided by the count, as in the M-step). Voxels with
+    ``mask`` False or a label outside ``[0, num_segments)`` are ignored; empty segments get zeros.
+
+    Args:
+        points: ``(B, N, 3)``.
+        mask: ``(B, N)`` bool.
+        labels: ``(B, N)`` integer labels.
+        num_segments: K.
+
+    Returns:
+        counts: ``(B, K)`` long.
+        means: ``(B, K, 3)``.
+        covariances: ``(B, K, 3, 3)``.
+    """
+    B, N = _check_voxel_set(points, mask, labels)
+    K = int(num_segments)
+    if K < 1:
+        raise TorchhandError(f"num_segments: expected a positive integer, got {num_segments}")
+    use = mask & (labels >= 0) & (labels < K)
+    lab = torch.where(use, labels.long(), 0)
+    w = use.to(points.dtype).unsqueeze(-1)
+    counts = torch.zeros(B, K, dtype=torch.long, device=points.device).scatter_add_(1, lab, use.long())
+    denom = counts.clamp_min(1).to(points.dtype).unsqueeze(-1)
+    sums = points.new_zeros(B, K, 3).scatter_add_(1, lab.unsqueeze(-1).expand(B, N, 3), points * w)
+    means = sums / denom
+    centred = (points - means.gather(1, lab.unsqueeze(-1).expand(B, N, 3))) * w
+    outer = (centred.unsqueeze(-1) * centred.unsqueeze(-2)).reshape(B, N, 9)
+    cov = points.new_zeros(B, K, 9).scatter_add_(1, lab.unsqueeze(-1).expand(B, N, 9), outer)
+    return counts, means, (cov / denom).reshape(B, K, 3, 3)
+
+
+def cylinder_moments(length: torch.Tensor | float, radius: torch.Tensor | float) -> torch.Tensor:
+    """Covariance diagonal of a uniformly filled solid cylinder in its own frame (axis along y).
+
+    ``(r^2 / 4, L^2 / 12, r^2 / 4)``; the centroid is the middle of the axis.
+
+    Args:
+        length: ``(...)`` or a number, L.
+        radius: ``(...)`` or a number, r (broadcast against ``length``).
+
+    Returns:
+        ``(..., 3)`` variances along x, y, z; dtype from the tensor inputs (default dtype for numbers).
+    """
+    ref = length if isinstance(length, torch.Tensor) else radius
+    if isinstance(ref, torch.Tensor):
+        if not ref.is_floating_point():
+            raise DTypeError(f"cylinder_moments: expected floating-point inputs, got {ref.dtype}")
+        L = torch.as_tensor(length, dtype=ref.dtype, device=ref.device)
+        r = torch.as_tensor(radius, dtype=ref.dtype, device=ref.device)
+    else:
+        L, r = torch.tensor(float(length)), torch.tensor(float(radius))
+    L, r = torch.broadcast_tensors(L, r)
+    return torch.stack([r * r / 4, L * L / 12, r * r / 4], dim=-1)
