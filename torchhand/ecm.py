@@ -9,8 +9,9 @@ import torch
 
 from .errors import ShapeError, check_same_device, check_tensor
 from .mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
-from .model import HandModel
-from .mstep import exact_m_step, paper_m_step, segment_shape
+from .model import HandModel, retract_pose
+from .mstep import ExactObjective, paper_m_step, segment_shape
+from .solver import damped_step
 
 __all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights"]
 
@@ -24,7 +25,8 @@ class ECMConfig:
         max_iters: EM iteration cap per frame.
         tol: convergence when the log-likelihood changes by less than ``tol`` per voxel ...
         step_tol: ... and no pose parameter moved by more than ``step_tol`` (metres / radians).
-        m_iters: Gauss-Newton iterations inside one M-step.
+        m_iters: Gauss-Newton iterations inside one paper M-step (the exact M-step takes one damped step per
+            EM iteration, accepted on the observed-data log-posterior).
         outliers: add the uniform outlier component.
         outlier_weight: its starting mixing weight.
         weight_floor: a segment's weight never falls below this fraction of its volume share.
@@ -36,7 +38,7 @@ class ECMConfig:
     max_iters: int = 30
     tol: float = 1e-3
     step_tol: float = 2e-4
-    m_iters: int = 2
+    m_iters: int = 3
     outliers: bool = True
     outlier_weight: float = 0.05
     weight_floor: float = 0.25
@@ -124,22 +126,88 @@ def ecm(
     if config.outliers:
         floor[-1] = 1e-3
     done = empty.clone()
-    converged = torch.zeros(B, dtype=torch.bool, device=points.device)
-    iters = torch.zeros(B, dtype=torch.long, device=points.device)
-    loglik = torch.full((B,), -math.inf, dtype=points.dtype, device=points.device)
-    m_step = exact_m_step if config.method == "exact" else paper_m_step
+    if config.method == "exact":
+        pose, log_weights, loglik, iters, converged = _loop_exact(
+            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config
+        )
+    else:
+        pose, log_weights, loglik, iters, converged = _loop_paper(
+            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config
+        )
+    pose[:, :3] = pose[:, :3] + centre
+    pose = torch.where(empty[:, None], model.clamp(init), pose)
+    loglik = torch.where(empty, torch.zeros_like(loglik), loglik)
+    info = ECMInfo(iters, loglik, converged & ~empty, empty, log_weights.exp())
+    return pose, log_weights, info
+
+
+def _prior_logpdf(pose, prior_pose, weight):
+    return -0.5 * weight * ((pose[:, 6:] - prior_pose[:, 6:]) ** 2).sum(-1)
+
+
+def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config):
+    """Levenberg-Marquardt on the EM surrogate, one forward kinematics per iteration.
+
+    Each iteration evaluates the trial pose's E-step; the observed-data log-posterior decides acceptance. An
+    accepted trial's sufficient statistics give the exact M-step objective, linearised at the trial with the
+    same kinematics; a damped Gauss-Newton step on it proposes the next trial. A rejected trial is retried from
+    the last accepted linearisation with more damping, so the objective never decreases.
+    """
+    B = pose.shape[0]
+    dev, dt = pose.device, pose.dtype
+    iters = torch.zeros(B, dtype=torch.long, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    best = torch.full((B,), -math.inf, dtype=dt, device=dev)
+    loglik = torch.full((B,), -math.inf, dtype=dt, device=dev)
+    lam = torch.full((B,), 1e-3, dtype=dt, device=dev)
+    pose_acc = pose.clone()
+    r_acc = J_acc = None
+    for _ in range(config.max_iters):
+        st = model._state(pose, True)
+        P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+        resp, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
+        obj = ll + _prior_logpdf(pose, prior_pose, config.prior_weight)
+        active = ~done
+        accept = active & (obj >= best)
+        gain = (obj - best) / n_valid.clamp(min=1)
+        stats = _statistics_kn(feats, resp)
+        r, J = ExactObjective(model, stats, prior_pose, config.prior_weight, config.extra_variance)(pose, st)
+        if r_acc is None:
+            r_acc, J_acc = r, J
+        r_acc = torch.where(accept[:, None], r, r_acc)
+        J_acc = torch.where(accept[:, None, None], J, J_acc)
+        pose_acc = torch.where(accept[:, None], pose, pose_acc)
+        log_weights = torch.where(accept[:, None], update_log_weights(resp.sum(-1), floor), log_weights)
+        loglik = torch.where(accept, ll, loglik)
+        best = torch.where(accept, obj, best)
+        lam = torch.where(accept, (lam / 3).clamp(min=1e-7), lam * 4)
+        iters = iters + active.long()
+        step = damped_step(r_acc, J_acc, lam, pose_acc, model.lower, model.upper)
+        small = step.abs().amax(-1) < config.step_tol
+        conv = active & ((accept & (gain < config.tol) & small) | (lam > 1e6))
+        converged = converged | conv
+        done = done | conv
+        if bool(done.all()):
+            break
+        trial = model.clamp(retract_pose(pose_acc, step))
+        pose = torch.where(done[:, None], pose_acc, trial)
+    return pose_acc, log_weights, loglik, iters, converged
+
+
+def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config):
+    """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence."""
+    B = pose.shape[0]
+    dev, dt = pose.device, pose.dtype
+    iters = torch.zeros(B, dtype=torch.long, device=dev)
+    converged = torch.zeros(B, dtype=torch.bool, device=dev)
+    loglik = torch.full((B,), -math.inf, dtype=dt, device=dev)
     for _ in range(config.max_iters):
         st = model._state(pose, False)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
         stats = _statistics_kn(feats, resp)
         new_lw = update_log_weights(resp.sum(-1), floor)
-        if config.method == "exact":
-            new_pose, _ = m_step(
-                model, pose, stats, prior_pose, config.prior_weight, config.m_iters, config.extra_variance
-            )
-        else:
-            new_pose, _ = m_step(model, pose, stats, prior_pose, config.prior_weight, config.m_iters)
+        new_pose, _ = paper_m_step(model, pose, stats, prior_pose, config.prior_weight, config.m_iters)
         active = ~done
         iters = iters + active.long()
         step = (new_pose - pose).abs().amax(-1)
@@ -152,11 +220,7 @@ def ecm(
         done = done | conv
         if bool(done.all()):
             break
-    pose[:, :3] = pose[:, :3] + centre
-    pose = torch.where(empty[:, None], model.clamp(init), pose)
-    loglik = torch.where(empty, torch.zeros_like(loglik), loglik)
-    info = ECMInfo(iters, loglik, converged & ~empty, empty, log_weights.exp())
-    return pose, log_weights, info
+    return pose, log_weights, loglik, iters, converged
 
 
 def check_shape_mask(mask: torch.Tensor, points: torch.Tensor) -> None:

@@ -26,6 +26,7 @@ from .so3 import skew
 from .solver import SolverInfo, gauss_newton
 
 __all__ = [
+    "ExactObjective",
     "segment_shape",
     "clamp_eigenvalues",
     "rotation_candidates",
@@ -125,6 +126,45 @@ def _prior(pose, prior_pose, prior_weight):
     return r, J
 
 
+class ExactObjective:
+    """The exact M-step's objective as least squares: ``(x, state) -> (r (B, M), J (B, M, 27))``.
+
+    ``0.5 |r|^2 = 0.5 sum_k [N_k (m_k - mu_k)^T P_k (m_k - mu_k) + tr(P_k S_k)] + prior`` with
+    ``P_k = R_k U_k diag(1/lambda_k) U_k^T R_k^T``: the mean term as ``sqrt(N_k) lambda^-1/2 Q_k^T (m_k - mu_k)``
+    and the scatter term as ``L_k^T q_a / sqrt(lambda_a)`` for ``S_k = L_k L_k^T`` and the world principal axes
+    ``q_a`` (columns of ``Q_k = R_k U_k``).
+    """
+
+    def __init__(self, model, stats, prior_pose, prior_weight=1.0, extra_variance=0.0):
+        lam, U = segment_shape(model)
+        self.U = U
+        self.isl = (lam + extra_variance).rsqrt()  # (K, 3)
+        self.stats = stats
+        self.prior_pose, self.prior_weight = prior_pose, prior_weight
+        self.sqrtN = stats.counts.clamp(min=0).sqrt()
+        eye = torch.eye(3, dtype=stats.scatter.dtype, device=stats.scatter.device)
+        self.Lt = torch.linalg.cholesky_ex(stats.scatter + 1e-12 * eye)[0].transpose(-1, -2)
+
+    def __call__(self, x, st):
+        B = x.shape[0]
+        isl, Lt = self.isl, self.Lt
+        Q = st.T_world_segment[..., :3, :3] @ self.U  # (B, K, 3, 3): world principal axes as columns
+        Qt = Q.transpose(-1, -2)  # rows q_a
+        v = self.stats.means - st.means  # (B, K, 3)
+        scale = self.sqrtN[..., None] * isl  # (B, K, 3)
+        r_mean = scale * (Qt @ v[..., None]).squeeze(-1)
+        qxv = torch.linalg.cross(Qt, v[:, :, None, :].expand_as(Qt), dim=-1)  # (B, K, 3, 3)
+        J_mean = scale[..., None] * (qxv @ st.J_rotations - Qt @ st.J_means)  # (B, K, 3, 27)
+        r_sc = (Lt @ Q) * isl[:, None, :]  # (B, K, 3 i, 3 a)
+        # d(L^T q_a) = -L^T [q_a]_x dw
+        J_sc = -(Lt[:, :, None] @ skew(Qt) @ st.J_rotations[:, :, None]) * isl[None, :, :, None, None]
+        J_sc = J_sc.transpose(2, 3)  # (B, K, 3 i, 3 a, 27) to match r_sc's (i, a) order
+        rp, Jp = _prior(x, self.prior_pose, self.prior_weight)
+        r = torch.cat([r_mean.reshape(B, -1), r_sc.reshape(B, -1), rp], -1)
+        J = torch.cat([J_mean.reshape(B, -1, 27), J_sc.reshape(B, -1, 27), Jp], 1)
+        return r, J
+
+
 def exact_m_step(
     model: HandModel,
     pose: torch.Tensor,
@@ -139,33 +179,10 @@ def exact_m_step(
     ``pose (B, 27)`` is the start; ``stats`` the E-step's counts, means, scatter; ``prior_pose (B, 27)`` and
     ``prior_weight`` a quadratic pull on the joint angles (radians^-2). Returns the new pose and the solver info.
     """
-    lam, U = segment_shape(model)
-    lam = lam + extra_variance
-    isl = lam.rsqrt()  # (K, 3)
-    B = pose.shape[0]
-    sqrtN = stats.counts.clamp(min=0).sqrt()  # (B, K)
-    eye = torch.eye(3, dtype=pose.dtype, device=pose.device)
-    L = torch.linalg.cholesky_ex(stats.scatter + 1e-12 * eye)[0]
-    Lt = L.transpose(-1, -2)
+    objective = ExactObjective(model, stats, prior_pose, prior_weight, extra_variance)
 
     def residual(x):
-        st = model._state(x, True)
-        R = st.T_world_segment[..., :3, :3]
-        Q = R @ U  # (B, K, 3, 3): world principal axes as columns
-        Qt = Q.transpose(-1, -2)  # rows q_a
-        v = stats.means - st.means  # (B, K, 3)
-        scale = sqrtN[..., None] * isl  # (B, K, 3)
-        r_mean = scale * (Qt @ v[..., None]).squeeze(-1)
-        qxv = torch.linalg.cross(Qt, v[:, :, None, :].expand_as(Qt), dim=-1)  # (B, K, 3, 3)
-        J_mean = scale[..., None] * (qxv @ st.J_rotations - Qt @ st.J_means)  # (B, K, 3, 27)
-        r_sc = (Lt @ Q) * isl[:, None, :]  # (B, K, 3 i, 3 a)
-        # d(L^T q_a) = -L^T [q_a]_x dw
-        J_sc = -(Lt[:, :, None] @ skew(Qt) @ st.J_rotations[:, :, None]) * isl[None, :, :, None, None]
-        J_sc = J_sc.transpose(2, 3)  # (B, K, 3 i, 3 a, 27) to match r_sc's (i, a) order
-        rp, Jp = _prior(x, prior_pose, prior_weight)
-        r = torch.cat([r_mean.reshape(B, -1), r_sc.reshape(B, -1), rp], -1)
-        J = torch.cat([J_mean.reshape(B, -1, 27), J_sc.reshape(B, -1, 27), Jp], 1)
-        return r, J
+        return objective(x, model._state(x, True))
 
     return gauss_newton(residual, pose, retract_pose, model.lower, model.upper, max_iters=iters, rtol=0.0)
 
