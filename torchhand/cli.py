@@ -74,8 +74,173 @@ def _run_model(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- simulate
+def _add_simulate(p: argparse.ArgumentParser) -> None:
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--motion", choices=["wave", "random", "open", "fist", "pinch", "point"], default="wave")
+    src.add_argument("--poses", metavar="POSES.npy", help="a (T, 27) array of poses")
+    p.add_argument("--frames", type=int, default=50, help="number of frames (ignored with --poses)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--resolution", type=int, default=256, help="image height = width in pixels")
+    p.add_argument("--distance", type=float, default=0.45, help="camera distance from the hand (m)")
+    p.add_argument("--voxel-size", type=float, default=0.003, help="metres")
+    p.add_argument("--voxels", choices=["cylinders", "hull", "none"], default="cylinders")
+    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
+    p.add_argument("--side", choices=["right", "left"], default="right")
+    n = p.add_argument_group("noise")
+    n.add_argument("--jitter", type=float, default=0.0, help="voxel position noise std (m)")
+    n.add_argument("--outliers", type=float, default=0.0, help="fraction of clutter voxels")
+    n.add_argument("--drop", type=float, default=0.0, help="fraction of voxels removed as a missing part")
+    n.add_argument("--wrist", action="store_true", help="add a forearm blob below the palm")
+    n.add_argument("--erode", type=int, default=0, help="silhouette erosion (pixels)")
+    n.add_argument("--dilate", type=int, default=0, help="silhouette dilation (pixels)")
+    n.add_argument("--flip", type=float, default=0.0, help="fraction of flipped silhouette pixels")
+    n.add_argument("--missing-camera", type=int, default=None, help="blank this camera's silhouettes")
+    n.add_argument("--min-cameras", type=int, default=None, help="hull: occupied in at least k cameras")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", required=True, metavar="SEQ.h5")
+
+
+def _load_poses(args, model):
+    from . import motions
+
+    if args.poses:
+        import numpy as np
+
+        try:
+            arr = np.load(args.poses)
+        except (OSError, ValueError) as e:
+            raise CliError(f"cannot read poses from {args.poses!r}: {e}") from e
+        return motions.from_array(model, arr)
+    if args.frames < 1:
+        raise CliError(f"--frames must be >= 1, got {args.frames}")
+    if args.motion == "wave":
+        return motions.wave(model, max(args.frames, 5))
+    if args.motion == "random":
+        return motions.random_motion(model, args.frames, seed=args.seed)
+    return motions.static(model, args.motion, args.frames)
+
+
+def _run_simulate(args: argparse.Namespace) -> int:
+    from .io import write_sequence
+    from .model import HandModel
+    from .simulate import SimulationConfig, simulate_sequence
+
+    model = HandModel.load(args.hand, side=args.side).to(args.device)
+    poses = _load_poses(args, model)
+    cfg = SimulationConfig(
+        voxel_size=args.voxel_size, voxels=args.voxels, cameras=args.cameras, resolution=args.resolution,
+        distance=args.distance, jitter=args.jitter, outliers=args.outliers, drop=args.drop, wrist=args.wrist,
+        erode=args.erode, dilate=args.dilate, flip=args.flip, missing_camera=args.missing_camera,
+        min_cameras=args.min_cameras, seed=args.seed,
+    )  # fmt: skip
+    seq = simulate_sequence(model, poses, cfg)
+    write_sequence(args.out, seq)
+    n = "no" if seq.mask is None else f"{seq.mask.sum(1).float().mean():.0f} mean"
+    print(f"wrote {args.out}: {seq.num_frames} frames, {args.cameras} cameras, {n} voxels per frame ({args.voxels})")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- carve
+def _add_carve(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", metavar="SEQ.h5")
+    p.add_argument("--out", required=True, metavar="OUT.h5")
+    p.add_argument("--voxel-size", type=float, default=0.003)
+    p.add_argument("--min-cameras", type=int, default=None)
+    p.add_argument("--dilate", type=int, default=1, help="silhouette dilation before carving (pixels)")
+    p.add_argument("--device", default="cpu")
+
+
+def _run_carve(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .io import read_sequence, write_sequence
+
+    seq = read_sequence(args.sequence)
+    if seq.silhouettes is None:
+        raise CliError(f"{args.sequence} has no /silhouettes to carve")
+    points, mask = _carve_sequence(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
+    out = dataclasses.replace(seq, points=points, mask=mask, voxel_size=args.voxel_size, labels=None)
+    write_sequence(args.out, out)
+    print(f"wrote {args.out}: {out.num_frames} frames, {mask.sum(1).float().mean():.0f} mean voxels per frame")
+    return 0
+
+
+def _carve_sequence(seq, voxel_size, min_cameras, dilate, device):
+    from .cameras import Cameras
+    from .simulate import visual_hull
+
+    cams = Cameras(seq.cameras_K, seq.cameras_T_cam_world, tuple(int(v) for v in seq.image_size)).to(device=device)
+    points, mask, _ = visual_hull(seq.silhouettes.to(device), cams, voxel_size, min_cameras, dilate)
+    return points.float().cpu(), mask.cpu()
+
+
+# ---------------------------------------------------------------------------------------------- track
+def _add_track(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", metavar="SEQ.h5")
+    p.add_argument("--out", required=True, metavar="RESULT.h5")
+    p.add_argument("--init", choices=["pose", "keypoints"], default="pose")
+    p.add_argument("--method", choices=["exact", "paper"], default="exact")
+    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
+    p.add_argument("--side", choices=["right", "left"], default="right")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
+    p.add_argument("--velocity", action="store_true", help="start frames from a constant-velocity prediction")
+    p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
+
+
+def _run_track(args: argparse.Namespace) -> int:
+    import time
+
+    import torch
+
+    from .ecm import ECMConfig
+    from .io import read_sequence, write_result
+    from .model import HandModel
+    from .tracker import track
+
+    model = HandModel.load(args.hand, side=args.side).to(args.device)
+    seq = read_sequence(args.sequence)
+    if args.init == "pose" and seq.pose is None:
+        raise CliError(f"{args.sequence} has no /pose for --init pose (try --init keypoints)")
+    if args.init == "keypoints" and seq.keypoints is None:
+        raise CliError(f"{args.sequence} has no /keypoints for --init keypoints")
+    points, mask = seq.points, seq.mask
+    if points is None:
+        points, mask = _carve_sequence(seq, args.voxel_size, None, 1, args.device)
+    dev = torch.device(args.device)
+    pts = points.to(dev, model.dtype)[None]
+    msk = mask.to(dev)[None]
+    init = {}
+    if args.init == "pose":
+        init["init_pose"] = seq.pose[:1].to(dev, model.dtype)
+    else:
+        init["init_keypoints"] = seq.keypoints[:1].to(dev, model.dtype)
+    cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
+    t0 = time.perf_counter()
+    res = track(model, pts, msk, config=cfg, velocity=args.velocity, progress=True, **init)
+    dt = time.perf_counter() - t0
+    write_result(
+        args.out, res.pose[0].cpu(), res.keypoints[0].cpu(), res.loglik[0].cpu(), res.iterations[0].cpu(),
+        res.converged[0].cpu(),
+        {"method": args.method, "hand": model.description.name, "side": model.side, "init": args.init,
+         "outliers": int(not args.no_outliers), "source": str(args.sequence)},
+    )  # fmt: skip
+    T = res.pose.shape[1]
+    msg = f"wrote {args.out}: {T} frames in {dt:.2f} s ({T / dt:.1f} frames/s), method {args.method}"
+    if seq.keypoints is not None:
+        err = (res.keypoints[0].cpu() - seq.keypoints.to(res.keypoints.dtype)).norm(dim=-1).mean(-1) * 1e3
+        msg += f", mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)"
+    print(msg)
+    return 0
+
+
 COMMANDS = [
     ("model", "show the hand model: parameters, limits, segments, keypoints", _add_model, _run_model),
+    ("simulate", "simulate a sequence: motion, cameras, silhouettes, voxels -> SEQ.h5", _add_simulate, _run_simulate),
+    ("carve", "add visual-hull voxels carved from a sequence's silhouettes", _add_carve, _run_carve),
+    ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
 ]
 
 
