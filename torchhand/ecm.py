@@ -36,8 +36,8 @@ class ECMConfig:
 
     method: str = "exact"
     max_iters: int = 30
-    tol: float = 1e-3
-    step_tol: float = 2e-4
+    tol: float = 1e-2
+    step_tol: float = 1e-3
     m_iters: int = 3
     outliers: bool = True
     outlier_weight: float = 0.05
@@ -141,6 +141,11 @@ def ecm(
     return pose, log_weights, info
 
 
+def _counts(resp, resp_out):
+    counts = resp.sum(-1)
+    return counts if resp_out is None else torch.cat([counts, resp_out.sum(-1, keepdim=True)], -1)
+
+
 def _prior_logpdf(pose, prior_pose, weight):
     return -0.5 * weight * ((pose[:, 6:] - prior_pose[:, 6:]) ** 2).sum(-1)
 
@@ -165,7 +170,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
     for _ in range(config.max_iters):
         st = model._state(pose, True)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-        resp, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
+        resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
         obj = ll + _prior_logpdf(pose, prior_pose, config.prior_weight)
         active = ~done
         accept = active & (obj >= best)
@@ -177,7 +182,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
         r_acc = torch.where(accept[:, None], r, r_acc)
         J_acc = torch.where(accept[:, None, None], J, J_acc)
         pose_acc = torch.where(accept[:, None], pose, pose_acc)
-        log_weights = torch.where(accept[:, None], update_log_weights(resp.sum(-1), floor), log_weights)
+        log_weights = torch.where(accept[:, None], update_log_weights(_counts(resp, resp_out), floor), log_weights)
         loglik = torch.where(accept, ll, loglik)
         best = torch.where(accept, obj, best)
         lam = torch.where(accept, (lam / 3).clamp(min=1e-7), lam * 4)
@@ -204,9 +209,9 @@ def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
     for _ in range(config.max_iters):
         st = model._state(pose, False)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-        resp, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
+        resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
         stats = _statistics_kn(feats, resp)
-        new_lw = update_log_weights(resp.sum(-1), floor)
+        new_lw = update_log_weights(_counts(resp, resp_out), floor)
         new_pose, _ = paper_m_step(model, pose, stats, prior_pose, config.prior_weight, config.m_iters)
         active = ~done
         iters = iters + active.long()

@@ -56,7 +56,7 @@ def _features(points: torch.Tensor) -> torch.Tensor:
     return torch.cat([quadratic_features(points), points, torch.ones_like(points[..., :1])], -1)
 
 
-def _log_gaussians_kn(feats, means, precisions, logdets) -> torch.Tensor:
+def _log_gaussians_kn(feats, means, precisions, logdets, log_weights=None) -> torch.Tensor:
     P = precisions
     Pmu = (P @ means[..., None]).squeeze(-1)  # (B, K, 3)
     coef = torch.cat(
@@ -64,7 +64,8 @@ def _log_gaussians_kn(feats, means, precisions, logdets) -> torch.Tensor:
             -0.5 * torch.stack([P[..., 0, 0], P[..., 1, 1], P[..., 2, 2]], -1),
             -torch.stack([P[..., 0, 1], P[..., 0, 2], P[..., 1, 2]], -1),
             Pmu,
-            -0.5 * ((means * Pmu).sum(-1, keepdim=True) + logdets[..., None] + 3 * _LOG_2PI),
+            -0.5 * ((means * Pmu).sum(-1, keepdim=True) + logdets[..., None] + 3 * _LOG_2PI)
+            + (0.0 if log_weights is None else log_weights[..., None]),
         ],
         -1,
     )  # (B, K, 10)
@@ -101,23 +102,39 @@ def e_step(
         responsibilities ``(B, N, K)`` (rows of padded voxels are zero) and the log-likelihood ``(B,)``
         summed over the valid voxels.
     """
-    resp, loglik = _e_step_kn(_features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity)
+    resp, resp_out, loglik = _e_step_kn(
+        _features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity
+    )
+    if resp_out is not None:
+        resp = torch.cat([resp, resp_out[:, None]], 1)
     return resp.transpose(1, 2), loglik
 
 
 def _e_step_kn(feats, mask, means, precisions, logdets, log_weights, outlier_logdensity):
-    logp = _log_gaussians_kn(feats, means, precisions, logdets) + log_weights[:, :16, None]  # (B, K, N)
+    """E-step in the ``(B, K, N)`` layout, in place where it can be.
+
+    Returns the segment responsibilities ``(B, 16, N)``, the outlier responsibilities ``(B, N)`` (or None) and
+    the log-likelihood ``(B,)``.
+    """
+    logp = _log_gaussians_kn(feats, means, precisions, logdets, log_weights[:, :16])  # (B, 16, N)
+    top = logp.amax(1)  # (B, N)
+    out = None
     if log_weights.shape[-1] == 17:
         if outlier_logdensity is None:
             raise ValueError("e_step: 17 weights need outlier_logdensity")
-        out = (outlier_logdensity + log_weights[:, 16])[:, None, None].expand(-1, 1, logp.shape[-1])
-        logp = torch.cat([logp, out], 1)
-    top = logp.amax(1, keepdim=True)
-    p = torch.exp((logp - top).clamp(min=-80.0))  # clamped: keeps exp out of slow float32 denormals
-    total = p.sum(1, keepdim=True)
-    resp = p * (mask[:, None, :] / total)
-    loglik = ((top + total.log()).squeeze(1) * mask).sum(-1)
-    return resp, loglik
+        out = (outlier_logdensity + log_weights[:, 16])[:, None].expand_as(top)
+        top = torch.maximum(top, out)
+    # clamped: keeps exp out of slow float32 denormals
+    p = logp.sub_(top[:, None]).clamp_(min=-80.0).exp_()
+    total = p.sum(1)
+    if out is not None:
+        p_out = (out - top).clamp_(min=-80.0).exp_()
+        total = total + p_out
+    loglik = ((top + total.log()) * mask).sum(-1)
+    scale = mask / total
+    resp = p.mul_(scale[:, None])
+    resp_out = None if out is None else p_out * scale
+    return resp, resp_out, loglik
 
 
 @dataclass

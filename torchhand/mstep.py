@@ -45,9 +45,14 @@ _PATTERN_DET = (torch.eye(3)[:, _PERMS].movedim(-2, -3)[:, None] * _SIGNS[:, Non
 def segment_shape(model: HandModel) -> tuple[torch.Tensor, torch.Tensor]:
     """The fixed shape of each segment: variances ``(16, 3)`` ascending and local principal axes
     ``U (16, 3, 3)`` (columns, a proper rotation), with ``Sigma_local = U diag(lambda) U^T``."""
-    lam, U = torch.linalg.eigh(model.segment_covariances_local.double())
-    U = U * torch.where(torch.linalg.det(U) < 0, -1.0, 1.0)[:, None, None] ** torch.tensor([0.0, 0.0, 1.0])
-    return lam.to(model.dtype), U.to(model.dtype)
+    key = (model.dtype, model.device)
+    cache = model.__dict__.setdefault("_segment_shape_cache", {})
+    if key not in cache:
+        lam, U = torch.linalg.eigh(model.segment_covariances_local.double().cpu())
+        U = U * torch.where(torch.linalg.det(U) < 0, -1.0, 1.0)[:, None, None] ** torch.tensor([0.0, 0.0, 1.0])
+        cache.clear()
+        cache[key] = (lam.to(model.device, model.dtype), U.to(model.device, model.dtype))
+    return cache[key]
 
 
 def clamp_eigenvalues(cov: torch.Tensor, shape_eigenvalues: torch.Tensor):
