@@ -34,10 +34,12 @@ def test_recovers_perturbed_pose(model, method):
     init[:, 6:] += 0.15 * torch.randn(3, 21, generator=g, dtype=torch.float64)
     init[:, :3] += 0.005 * torch.randn(3, 3, generator=g, dtype=torch.float64)
     init = model.clamp(init)
-    est, lw, info = ecm(model, pts, mask, init, config=ECMConfig(method=method))
+    # the paper's M-step in the paper's own setting: no outlier component
+    est, lw, info = ecm(model, pts, mask, init, config=ECMConfig(method=method, outliers=method == "exact"))
     assert (_kp_err(model, est, truth) < _kp_err(model, init, truth)).all()
     assert (_kp_err(model, est, truth) < (0.002 if method == "exact" else 0.004)).all()
     assert torch.allclose(info.weights.sum(-1), torch.ones(3, dtype=torch.float64))
+    assert info.weights.shape == (3, 17 if method == "exact" else 16)
     assert info.iterations.min() >= 1
 
 
@@ -71,12 +73,14 @@ def test_empty_frame_and_hidden_segment(model):
     mask[0] = False  # frame 0 is empty
     mask[1] &= labels[1] != 6  # frame 1 has no voxels of the index distal segment
     init = model.clamp(truth + 0.02)
-    est, lw, info = ecm(model, pts, mask, init)
-    assert torch.isfinite(est).all() and torch.isfinite(lw).all()
-    assert info.empty.tolist() == [True, False] and not info.converged[0]
-    assert torch.equal(est[0], init[0])
-    assert ((est[:, 6:] >= model.lower[6:]) & (est[:, 6:] <= model.upper[6:])).all()
-    # the hidden segment stays near where the prior puts it
+    for density in ("occupied", "box"):
+        est, lw, info = ecm(model, pts, mask, init, config=ECMConfig(outlier_density=density))
+        assert torch.isfinite(est).all() and torch.isfinite(lw).all()
+        assert info.empty.tolist() == [True, False] and not info.converged[0]
+        assert torch.equal(est[0], init[0])
+        assert ((est[:, 6:] >= model.lower[6:]) & (est[:, 6:] <= model.upper[6:])).all()
+    # with the bounding-box outlier density the hidden segment stays near where the prior puts it (the robust
+    # occupied-volume density lets its neighbours take over its place: see ECMConfig.outlier_density)
     assert (model.keypoints(est[1])[8] - model.keypoints(truth[1])[8]).norm() < 0.01
 
 

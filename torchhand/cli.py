@@ -236,11 +236,54 @@ def _run_track(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- eval
+def _add_eval(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="+", metavar="SEQ.h5|DIR", help="sequence files, or folders of *.h5 files")
+    p.add_argument("--out", required=True, metavar="REPORT_DIR", help="report folder (report.json, CSV, plots)")
+    p.add_argument("--method", choices=["exact", "paper"], default="exact")
+    p.add_argument("--init", choices=["pose", "keypoints"], default="pose", help="start from the true pose/keypoints")
+    p.add_argument("--device", default="cpu", help="cpu or cuda; under torchrun with CUDA: cuda:LOCAL_RANK")
+    p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
+    p.add_argument("--velocity", action="store_true", help="start frames from a constant-velocity prediction")
+    p.add_argument("--dtype", choices=["float64", "float32"], default="float64",
+                   help="float64 (default) makes results independent of batching; float32 is faster")  # fmt: skip
+    p.add_argument("--batch-size", type=int, default=32, help="sequences tracked together (0: all)")
+    p.add_argument("--voxel-size", type=float, default=0.003, help="for carving files without /points")
+    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
+    p.add_argument("--side", choices=["right", "left"], default="right")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    from .evaluate import EvalConfig, evaluate
+
+    if args.batch_size < 0:
+        raise CliError(f"--batch-size must be >= 0, got {args.batch_size}")
+    cfg = EvalConfig(
+        inputs=list(args.inputs), out=args.out, method=args.method, outliers=not args.no_outliers, init=args.init,
+        velocity=args.velocity, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
+        voxel_size=args.voxel_size, hand=args.hand, side=args.side, plots=not args.no_plots,
+    )  # fmt: skip
+    report = evaluate(cfg)
+    if report is None:  # a torchrun process other than rank 0
+        return 0
+    m, t = report["overall"]["metrics"], report["timing"]
+    msg = (
+        f"wrote {args.out}/report.json: {report['overall']['sequences']} sequences, {m['frames']} frames, "
+        f"mean keypoint error {m['mean_mm']:.2f} mm, AUC {m['auc']:.3f}, {t['frames_per_second']:.1f} frames/s"
+    )
+    if report["skipped"]:
+        msg += f", {len(report['skipped'])} skipped"
+    print(msg)
+    return 0
+
+
 COMMANDS = [
     ("model", "show the hand model: parameters, limits, segments, keypoints", _add_model, _run_model),
     ("simulate", "simulate a sequence: motion, cameras, silhouettes, voxels -> SEQ.h5", _add_simulate, _run_simulate),
     ("carve", "add visual-hull voxels carved from a sequence's silhouettes", _add_carve, _run_carve),
     ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
+    ("eval", "track many sequence files and score them against ground truth -> REPORT_DIR", _add_eval, _run_eval),
 ]
 
 

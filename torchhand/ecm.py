@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -10,10 +11,13 @@ import torch
 from .errors import ShapeError, check_same_device, check_tensor
 from .mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
 from .model import HandModel, retract_pose
-from .mstep import ExactObjective, paper_m_step, segment_shape
+from .mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
 from .solver import damped_step
 
-__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights"]
+__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "WIDE_BASIN"]
+
+#: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
+WIDE_BASIN = (1e-4, 2.5e-5)
 
 
 @dataclass
@@ -31,7 +35,17 @@ class ECMConfig:
         outlier_weight: its starting mixing weight.
         weight_floor: a segment's weight never falls below this fraction of its volume share.
         prior_weight: pull of the joint angles towards the frame's starting pose (per radian^2).
+        support_weight: extra pull on the joints of a segment with fewer voxels than its volume predicts, per
+            missing voxel (see :func:`torchhand.mstep.prior_weights`).
         extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
+        outlier_density: the outlier component's density in the final stage: ``"box"`` (uniform over the
+            voxels' bounding box) or ``"occupied"`` (uniform over the occupied volume, ``1 / (N v^3)``: a segment
+            keeps only the voxels it explains better than the data's own density, which makes the fit robust to
+            wrist mass and hull bulges, at the price of a narrower basin of convergence).
+        outlier_cap: the outlier weight's upper bound (1 = none).
+        coarse_to_fine: extra variances (m^2) of stages run first, each to convergence, with the box outlier
+            density: blurred segments widen the basin of convergence for far-off starts (``WIDE_BASIN``).
+        voxel_size: voxel edge for the occupied density (default: estimated from the voxels' spacing).
     """
 
     method: str = "exact"
@@ -43,9 +57,16 @@ class ECMConfig:
     outlier_weight: float = 0.05
     weight_floor: float = 0.25
     prior_weight: float = 1.0
+    support_weight: float = 10.0
     extra_variance: float = 0.0
+    outlier_density: str = "occupied"
+    outlier_cap: float = 1.0
+    coarse_to_fine: tuple[float, ...] = ()
+    voxel_size: float | None = None
 
     def __post_init__(self):
+        if self.outlier_density not in ("box", "occupied"):
+            raise ValueError(f"ECMConfig.outlier_density: expected 'box' or 'occupied', got {self.outlier_density!r}")
         if self.method not in ("exact", "paper"):
             raise ValueError(f"ECMConfig.method: expected 'exact' or 'paper', got {self.method!r}")
 
@@ -120,25 +141,49 @@ def ecm(
     pose = model.clamp(init.clone())
     pose[:, :3] = pose[:, :3] - centre
     prior_pose = pose.clone()
-    olog = outlier_log_density(pts, mask) if config.outliers else None
+    # outlier densities of the stages: uniform over the voxels' bounding box (wide basin), then uniform over
+    # the occupied volume (robust: segments keep only voxels they explain better than the data's own density)
+    stages = [(None, ev) for ev in config.coarse_to_fine] + [(None, config.extra_variance)]
+    if config.outliers:
+        box = outlier_log_density(pts, mask)
+        final = box
+        if config.outlier_density == "occupied":
+            vs = config.voxel_size or _voxel_size(pts, mask)
+            final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * vs**3))
+        stages = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
     feats = _features(pts)
     floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
+    cap = None
     if config.outliers:
         floor[-1] = 1e-3
-    done = empty.clone()
-    if config.method == "exact":
-        pose, log_weights, loglik, iters, converged = _loop_exact(
-            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config
+        cap = config.outlier_cap if config.outlier_cap < 1 else None
+    loop = _loop_exact if config.method == "exact" else _loop_paper
+    iters = torch.zeros(B, dtype=torch.long, device=points.device)
+    for olog, ev in stages:
+        cfg = config if ev == config.extra_variance else dataclasses.replace(config, extra_variance=ev)
+        pose, log_weights, loglik, it, converged = loop(
+            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, empty.clone(), n_valid, cfg
         )
-    else:
-        pose, log_weights, loglik, iters, converged = _loop_paper(
-            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config
-        )
+        iters = iters + it
     pose[:, :3] = pose[:, :3] + centre
     pose = torch.where(empty[:, None], model.clamp(init), pose)
     loglik = torch.where(empty, torch.zeros_like(loglik), loglik)
     info = ECMInfo(iters, loglik, converged & ~empty, empty, log_weights.exp())
     return pose, log_weights, info
+
+
+def _voxel_size(pts: torch.Tensor, mask: torch.Tensor, sample: int = 128) -> torch.Tensor:
+    """Typical voxel spacing ``(B,)``: the median nearest-neighbour distance of a few voxels per frame."""
+    B, N, _ = pts.shape
+    idx = torch.linspace(0, N - 1, min(sample, N), device=pts.device).long()
+    q = pts[:, idx]  # (B, s, 3)
+    d = torch.cdist(q, pts)  # (B, s, N)
+    d = torch.where(mask[:, None, :], d, torch.full_like(d, float("inf")))
+    d = torch.where(d < 1e-9, torch.full_like(d, float("inf")), d)  # the voxel itself
+    nn = d.amin(-1)
+    nn = torch.where(mask[:, idx] & torch.isfinite(nn), nn, torch.full_like(nn, float("nan")))
+    v = nn.nanmedian(-1).values
+    return torch.where(torch.isfinite(v), v, torch.full_like(v, 0.003))
 
 
 def _counts(resp, resp_out):
@@ -147,10 +192,11 @@ def _counts(resp, resp_out):
 
 
 def _prior_logpdf(pose, prior_pose, weight):
-    return -0.5 * weight * ((pose[:, 6:] - prior_pose[:, 6:]) ** 2).sum(-1)
+    """Log of the joint prior ``(B,)``; ``weight`` a number or per joint ``(B, 21)``."""
+    return -0.5 * (weight * (pose[:, 6:] - prior_pose[:, 6:]) ** 2).sum(-1)
 
 
-def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config):
+def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, done, n_valid, config):
     """Levenberg-Marquardt on the EM surrogate, one forward kinematics per iteration.
 
     Each iteration evaluates the trial pose's E-step; the observed-data log-posterior decides acceptance. An
@@ -171,18 +217,19 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
         st = model._state(pose, True)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
-        obj = ll + _prior_logpdf(pose, prior_pose, config.prior_weight)
+        stats = _statistics_kn(feats, resp)
+        pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
+        obj = ll + _prior_logpdf(pose, prior_pose, pw)
         active = ~done
         accept = active & (obj >= best)
         gain = (obj - best) / n_valid.clamp(min=1)
-        stats = _statistics_kn(feats, resp)
-        r, J = ExactObjective(model, stats, prior_pose, config.prior_weight, config.extra_variance)(pose, st)
+        r, J = ExactObjective(model, stats, prior_pose, pw, config.extra_variance)(pose, st)
         if r_acc is None:
             r_acc, J_acc = r, J
         r_acc = torch.where(accept[:, None], r, r_acc)
         J_acc = torch.where(accept[:, None, None], J, J_acc)
         pose_acc = torch.where(accept[:, None], pose, pose_acc)
-        log_weights = torch.where(accept[:, None], update_log_weights(_counts(resp, resp_out), floor), log_weights)
+        log_weights = torch.where(accept[:, None], update_log_weights(_counts(resp, resp_out), floor, cap), log_weights)
         loglik = torch.where(accept, ll, loglik)
         best = torch.where(accept, obj, best)
         lam = torch.where(accept, (lam / 3).clamp(min=1e-7), lam * 4)
@@ -199,7 +246,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
     return pose_acc, log_weights, loglik, iters, converged
 
 
-def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, done, n_valid, config):
+def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, done, n_valid, config):
     """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence."""
     B = pose.shape[0]
     dev, dt = pose.device, pose.dtype
@@ -211,8 +258,9 @@ def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
         stats = _statistics_kn(feats, resp)
-        new_lw = update_log_weights(_counts(resp, resp_out), floor)
-        new_pose, _ = paper_m_step(model, pose, stats, prior_pose, config.prior_weight, config.m_iters)
+        new_lw = update_log_weights(_counts(resp, resp_out), floor, cap)
+        pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
+        new_pose, _ = paper_m_step(model, pose, stats, prior_pose, pw, config.m_iters)
         active = ~done
         iters = iters + active.long()
         step = (new_pose - pose).abs().amax(-1)

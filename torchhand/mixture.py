@@ -164,9 +164,16 @@ def _statistics_kn(feats: torch.Tensor, resp_kn: torch.Tensor, eps: float = 1e-9
     return Statistics(counts, means, scatter)
 
 
-def update_log_weights(counts: torch.Tensor, floor: torch.Tensor | float) -> torch.Tensor:
+def update_log_weights(
+    counts: torch.Tensor, floor: torch.Tensor | float, outlier_cap: float | None = None
+) -> torch.Tensor:
     """Mixing weights from component counts ``(B, K)``, each at least ``floor`` (``(K,)`` or a number),
-    renormalised; returned as logs."""
+    renormalised; returned as logs. With ``outlier_cap`` the last (outlier) weight is at most that."""
     total = counts.sum(-1, keepdim=True).clamp(min=1e-12)
-    w = torch.maximum(counts / total, torch.as_tensor(floor, dtype=counts.dtype, device=counts.device))
+    w = counts / total
+    if outlier_cap is not None:
+        seg = w[..., :-1]
+        out = w[..., -1:].clamp(max=outlier_cap)
+        w = torch.cat([seg / seg.sum(-1, keepdim=True).clamp(min=1e-12) * (1 - out), out], -1)
+    w = torch.maximum(w, torch.as_tensor(floor, dtype=counts.dtype, device=counts.device))
     return torch.log(w / w.sum(-1, keepdim=True))

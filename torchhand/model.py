@@ -113,6 +113,13 @@ class HandModel(nn.Module):
         buf("cylinder_radius", [p.size[0] for p in cyl])
         buf("cylinder_segment", [p.segment for p in cyl], torch.long)
         self.has_boxes = any(p.kind == "box" for p in desc.primitives)
+        # the segment each joint drives directly (through a zero-length knuckle link where there is one)
+        child_segment = []
+        for link in desc.joint_child:
+            while link not in SEGMENT_NAMES:
+                link = next(c for c, p in desc.parent.items() if p == link)
+            child_segment.append(SEGMENT_NAMES.index(link))
+        buf("joint_segment", child_segment, torch.long)
 
     # ------------------------------------------------------------------ constructors
     @classmethod

@@ -123,11 +123,23 @@ def extract_rotations(A: torch.Tensor, U: torch.Tensor, R_current: torch.Tensor,
     return torch.gather(R_cand, 2, best[..., None, None, None].expand(*best.shape, 1, 3, 3)).squeeze(2)
 
 
+def prior_weights(model: HandModel, counts: torch.Tensor, prior_weight: float, support_weight: float):
+    """Per-joint prior weights ``(B, 21)``: ``prior_weight`` plus, for a joint whose segment has fewer voxels
+    than its volume share predicts, ``support_weight`` times the missing count. A segment without voxels thus
+    keeps the joint angles it started the frame with."""
+    share = model.segment_volumes / model.segment_volumes.sum()
+    expected = share * counts.sum(-1, keepdim=True)  # (B, 16)
+    missing = (expected - counts).clamp(min=0)[:, model.joint_segment]  # (B, 21)
+    return prior_weight + support_weight * missing
+
+
 def _prior(pose, prior_pose, prior_weight):
-    w = prior_weight**0.5
+    """Residuals ``sqrt(w) (theta - theta_0)`` of a quadratic joint prior; ``prior_weight`` a number or (B, 21)."""
+    w = torch.as_tensor(prior_weight, dtype=pose.dtype, device=pose.device).sqrt()
+    w = w.expand(pose.shape[0], 21) if w.dim() < 2 else w
     r = w * (pose[:, 6:] - prior_pose[:, 6:])
     J = pose.new_zeros(pose.shape[0], 21, 27)
-    J[:, :, 6:] = w * torch.eye(21, dtype=pose.dtype, device=pose.device)
+    J[:, :, 6:] = torch.diag_embed(w)
     return r, J
 
 

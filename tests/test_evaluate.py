@@ -1,0 +1,190 @@
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+import torch
+
+from torchhand import motions
+from torchhand.cli import main
+from torchhand.evaluate import EvalConfig, evaluate
+from torchhand.io import write_sequence
+from torchhand.simulate import SimulationConfig, simulate_sequence
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SIM = SimulationConfig(voxels="cylinders", cameras=2, resolution=64, voxel_size=0.005)
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Keep the in-process runs on one thread: this machine is shared with benchmarks."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, model32):
+    d = tmp_path_factory.mktemp("sequences")
+    write_sequence(d / "a_wave.h5", simulate_sequence(model32, motions.wave(model32, 50)[:6], SIM))
+    rnd = simulate_sequence(model32, motions.random_motion(model32, 5, seed=1), SIM)
+    write_sequence(d / "b_random.h5", rnd)
+    write_sequence(d / "c_no_truth.h5", dataclasses.replace(rnd, pose=None, keypoints=None, param_names=None))
+    (d / "d_corrupt.h5").write_bytes(b"this is not an HDF5 file")
+    return d
+
+
+@pytest.fixture(scope="module")
+def single(data, tmp_path_factory, one_thread):
+    out = tmp_path_factory.mktemp("report")
+    assert main(["eval", str(data), "--out", str(out)]) == 0
+    return out, json.loads((out / "report.json").read_text())
+
+
+def _strip_timing(sequences):
+    return [{k: v for k, v in s.items() if k != "timing"} for s in sequences]
+
+
+def assert_close_tree(a, b, rel=1e-6, path="report"):
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), path
+        for k in a:
+            assert_close_tree(a[k], b[k], rel, f"{path}/{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            assert_close_tree(x, y, rel, f"{path}[{i}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=rel, abs=1e-12), path
+    else:
+        assert a == b, path
+
+
+def test_report_fields_and_accuracy(single, data):
+    out, r = single
+    assert r["format"] == "torchhand.eval" and r["version"] == 1 and r["processes"] == 1
+    assert {"torch", "python", "cores", "commit"} <= r["machine"].keys()
+    assert r["settings"]["method"] == "exact" and r["settings"]["init"] == "pose" and r["settings"]["outliers"]
+    names = [s["name"] for s in r["sequences"]]
+    assert names == ["000_a_wave", "001_b_random"]
+    assert [s["frames"] for s in r["sequences"]] == [6, 5]
+    assert r["overall"]["frames"] == 11 and r["overall"]["sequences"] == 2
+    for s in r["sequences"] + [r["overall"]]:
+        m = s["metrics"]
+        assert m["mean_mm"] < 5.0 and m["worst_frame_mm"] < 10.0 and m["auc"] > 0.8 and m["failure_rate"] == 0.0
+        assert m["joint_angles"]["mean_deg"] < 5.0 and len(m["joint_angles"]["per_joint_deg"]) == 21
+        assert len(m["per_keypoint_mm"]) == 21 and len(m["curve"]["fractions"]) == 51
+    # overall = frames pooled: the mean is the frame-weighted mean of the sequences' means
+    pooled = sum(s["metrics"]["mean_mm"] * s["frames"] for s in r["sequences"]) / 11
+    assert r["overall"]["metrics"]["mean_mm"] == pytest.approx(pooled)
+    assert r["timing"]["frames_per_second"] > 0 and r["timing"]["per_process"][0]["frames"] == 11
+    skipped = {Path(s["path"]).name: s["reason"] for s in r["skipped"]}
+    assert set(skipped) == {"c_no_truth.h5", "d_corrupt.h5"}
+    assert "FileFormatError" in skipped["d_corrupt.h5"] and "/keypoints" in skipped["c_no_truth.h5"]
+
+
+def test_csv_and_plots(single):
+    out, r = single
+    rows = list(csv.DictReader((out / "per_sequence.csv").open()))
+    assert [row["name"] for row in rows] == ["000_a_wave", "001_b_random"]
+    for row, s in zip(rows, r["sequences"]):
+        assert float(row["mean_mm"]) == pytest.approx(s["metrics"]["mean_mm"], rel=1e-5)
+        assert int(row["frames"]) == s["frames"]
+    pngs = [r["plots"]["overall_curve"]] + [p for s in r["plots"]["sequences"].values() for p in s.values()]
+    assert len(pngs) == 5
+    for p in pngs:
+        assert (out / p).read_bytes()[:8] == PNG_SIGNATURE
+        assert matplotlib.image.imread(out / p).shape[0] > 0
+    stray = [p for p in out.rglob("*") if p.name.startswith(".")]
+    assert stray == []
+
+
+def test_results_independent_of_batching(single, data, tmp_path, one_thread):
+    _, r = single
+    files = [str(data / "b_random.h5"), str(data / "a_wave.h5")]  # another order, one sequence per batch
+    rep = evaluate(EvalConfig(inputs=files, out=str(tmp_path), batch_size=1, plots=False))
+    by_path = {Path(s["path"]).name: s for s in _strip_timing(rep["sequences"])}
+    for s in _strip_timing(r["sequences"]):
+        o = dict(by_path[Path(s["path"]).name])
+        for k in ("index", "name", "path"):
+            o[k] = s[k]
+        assert_close_tree(s, o, rel=1e-9)
+    assert rep["plots"] is None and not (tmp_path / "plots").exists()
+
+
+def test_carves_sequences_without_points_and_inits_from_keypoints(model32, tmp_path, one_thread):
+    poses = motions.wave(model32, 50)[:3]
+    seq = simulate_sequence(model32, poses, dataclasses.replace(SIM, voxels="none"))
+    assert seq.points is None
+    write_sequence(tmp_path / "sil.h5", seq)
+    rep = evaluate(
+        EvalConfig(inputs=[str(tmp_path / "sil.h5")], out=str(tmp_path / "out"), init="keypoints",
+                   voxel_size=0.006, plots=False)
+    )  # fmt: skip
+    s = rep["sequences"][0]
+    assert s["carved"] and s["frames"] == 3 and s["mean_voxels"] > 0
+    assert math.isfinite(s["metrics"]["mean_mm"]) and rep["skipped"] == []
+
+
+def _one_line_error(capsys, argv):
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("torchhand eval: error:") and err.count("\n") == 1 and "Traceback" not in err
+    return err
+
+
+def test_bad_arguments_are_one_line_errors(capsys, tmp_path, data):
+    out = tmp_path / "out"
+    err = _one_line_error(capsys, ["eval", str(tmp_path / "missing.h5"), "--out", str(out)])
+    assert "missing.h5" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    err = _one_line_error(capsys, ["eval", str(empty), "--out", str(out)])
+    assert "no *.h5" in err
+    err = _one_line_error(capsys, ["eval", str(data / "d_corrupt.h5"), str(data / "c_no_truth.h5"), "--out", str(out)])
+    assert "none of the 2" in err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_torchrun_two_processes_write_the_same_report(single, data, tmp_path):
+    _, r = single
+    out = tmp_path / "dist"
+    torchrun = Path(sys.executable).parent / "torchrun"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node=2", "-m", "torchhand", "eval", str(data), "--out", str(out)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.count("wrote ") == 1  # rank 0 alone reports
+    d = json.loads((out / "report.json").read_text())
+    assert d["processes"] == 2 and len(d["timing"]["per_process"]) == 2
+    assert sorted(x["frames"] for x in d["timing"]["per_process"]) == [5, 6]  # round-robin: one sequence each
+    assert_close_tree(_strip_timing(r["sequences"]), _strip_timing(d["sequences"]))
+    assert_close_tree(r["overall"], d["overall"])
+    assert d["skipped"] == r["skipped"] and d["settings"] == r["settings"]
+    assert (out / "per_sequence.csv").exists() and (out / "plots" / "curve_overall.png").exists()
+
+
+def test_cli_options_are_recorded(data, tmp_path, one_thread, capsys):
+    argv = ["eval", str(data / "b_random.h5"), "--out", str(tmp_path), "--method", "paper", "--init", "keypoints",
+            "--no-outliers", "--velocity", "--dtype", "float32", "--batch-size", "0", "--no-plots"]  # fmt: skip
+    assert main(argv) == 0
+    assert capsys.readouterr().out.startswith(f"wrote {tmp_path}/report.json: 1 sequences, 5 frames")
+    r = json.loads((tmp_path / "report.json").read_text())
+    s = r["settings"]
+    assert (s["method"], s["init"], s["outliers"], s["velocity"], s["dtype"]) == (
+        "paper",
+        "keypoints",
+        False,
+        True,
+        "float32",
+    )
+    assert r["sequences"][0]["metrics"]["mean_mm"] < 10.0 and r["plots"] is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["per_sequence.csv", "report.json"]

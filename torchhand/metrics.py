@@ -1,0 +1,198 @@
+"""Accuracy metrics of estimated hand poses against ground truth: pure functions on tensors.
+
+Units: inputs in metres and radians, like the rest of the package; :func:`summarize` reports millimetres and
+degrees. Shapes: F frames (any leading dims flattened), J = 21 keypoints, D = 27 pose parameters, M thresholds.
+
+- :func:`keypoint_errors`: Euclidean error of every keypoint ``(..., 21)``.
+- :func:`mean_keypoint_error`: the per-frame mean over the 21 keypoints ``(...)``.
+- :func:`joint_angle_errors`: absolute differences of the 21 joint angles ``(..., 21)``.
+- :func:`worst_keypoint_curve`: the field's curve, the fraction of frames whose *worst* keypoint error is at most
+  each threshold, and its normalised area (AUC).
+- :func:`failure_rate`: the fraction of frames whose mean keypoint error exceeds a threshold.
+- :func:`summarize`: all of the above as a JSON-ready dict.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from .errors import ShapeError, TorchhandError, check_tensor
+from .shape import JOINT_NAMES, KEYPOINT_NAMES
+
+__all__ = [
+    "Curve",
+    "DEFAULT_THRESHOLDS",
+    "keypoint_errors",
+    "mean_keypoint_error",
+    "joint_angle_errors",
+    "worst_keypoint_curve",
+    "failure_rate",
+    "joint_angle_summary",
+    "summarize",
+]
+
+#: thresholds of the worst-keypoint curve: 0 to 50 mm in 1 mm steps (metres)
+DEFAULT_THRESHOLDS = tuple(i * 1e-3 for i in range(51))
+
+
+class Curve(NamedTuple):
+    """The worst-keypoint curve: ``thresholds (M,)`` metres, ``fractions (M,)`` in [0, 1], ``auc`` in [0, 1]."""
+
+    thresholds: torch.Tensor
+    fractions: torch.Tensor
+    auc: float
+
+
+def _pair(pred: torch.Tensor, true: torch.Tensor, spec: str, names: tuple[str, str]) -> None:
+    check_tensor(pred, spec, names[0])
+    check_tensor(true, spec, names[1])
+    if pred.shape != true.shape:
+        raise ShapeError(f"{names[1]}: expected shape {tuple(pred.shape)} like {names[0]}, got {tuple(true.shape)}")
+
+
+def _common(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both on ``pred``'s device, in the wider of the two dtypes."""
+    dt = torch.promote_types(pred.dtype, true.dtype)
+    return pred.to(dt), true.to(pred.device, dt)
+
+
+def keypoint_errors(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """Euclidean distance of each keypoint: ``pred, true (..., 21, 3)`` -> ``(..., 21)`` (metres)."""
+    _pair(pred, true, "... 21 3", ("pred", "true"))
+    pred, true = _common(pred, true)
+    return torch.linalg.vector_norm(pred - true, dim=-1)
+
+
+def mean_keypoint_error(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """Mean over the 21 keypoints of each frame: ``pred, true (..., 21, 3)`` -> ``(...)`` (metres).
+
+    ``.mean()`` of the result is the mean keypoint error over all frames (every frame has 21 keypoints).
+    """
+    return keypoint_errors(pred, true).mean(-1)
+
+
+def joint_angle_errors(pred_pose: torch.Tensor, true_pose: torch.Tensor) -> torch.Tensor:
+    """Absolute joint-angle differences over the 21 joints: ``pred_pose, true_pose (..., 27)`` -> ``(..., 21)``.
+
+    Radians, in :data:`torchhand.shape.JOINT_NAMES` order (pose entries 6 to 26). Joint angles live within
+    their limits (less than a turn), so the plain difference is the angle between them; the palm is left out.
+    """
+    _pair(pred_pose, true_pose, "... 27", ("pred_pose", "true_pose"))
+    pred_pose, true_pose = _common(pred_pose, true_pose)
+    return (pred_pose[..., 6:] - true_pose[..., 6:]).abs()
+
+
+def _thresholds(thresholds, like: torch.Tensor) -> torch.Tensor:
+    t = DEFAULT_THRESHOLDS if thresholds is None else thresholds
+    t = t if isinstance(t, torch.Tensor) else torch.as_tensor(t, dtype=torch.float64)  # no float32 rounding
+    t = t.to(like.device, torch.float64)
+    if t.ndim != 1 or t.numel() < 2:
+        raise ShapeError(f"thresholds: expected shape (M,) with M >= 2, got {tuple(t.shape)}")
+    if not bool(torch.isfinite(t).all()) or not bool((t[1:] > t[:-1]).all()):
+        raise TorchhandError("thresholds: expected finite, strictly increasing values")
+    return t
+
+
+def worst_keypoint_curve(errors: torch.Tensor, thresholds=None) -> Curve:
+    """Fraction of frames whose worst keypoint error is at most each threshold, and the curve's normalised area.
+
+    Args:
+        errors: ``(F, 21)`` keypoint errors in metres (any leading dims are flattened into frames).
+        thresholds: ``(M,)`` strictly increasing, metres; default :data:`DEFAULT_THRESHOLDS` (0 to 50 mm).
+
+    Returns:
+        :class:`Curve` with ``fractions[i] = mean_f [max_j errors[f, j] <= thresholds[i]]`` and ``auc`` the
+        trapezoidal area under the curve divided by ``thresholds[-1] - thresholds[0]`` (in [0, 1]; 1 = every
+        frame's worst keypoint within the smallest threshold). With no frames, fractions and auc are 0.
+    """
+    check_tensor(errors, "... 21", "errors")
+    t = _thresholds(thresholds, errors)
+    worst = errors.reshape(-1, 21).to(t.dtype).amax(-1)  # (F,)
+    if worst.numel() == 0:
+        fractions = torch.zeros_like(t)
+    else:
+        fractions = (worst[None, :] <= t[:, None]).to(t.dtype).mean(-1)
+    area = torch.trapezoid(fractions, t) / (t[-1] - t[0])
+    return Curve(t, fractions, float(area))
+
+
+def failure_rate(errors: torch.Tensor, threshold: float = 0.020) -> float:
+    """Fraction of frames whose mean keypoint error exceeds ``threshold`` (metres, default 20 mm).
+
+    ``errors``: ``(F, 21)`` keypoint errors in metres (leading dims flattened). With no frames, 0.
+    """
+    check_tensor(errors, "... 21", "errors")
+    frame = errors.reshape(-1, 21).mean(-1)
+    if frame.numel() == 0:
+        return 0.0
+    return float((frame > threshold).to(torch.float64).mean())
+
+
+def joint_angle_summary(
+    pred_pose: torch.Tensor, true_pose: torch.Tensor, names: tuple[str, ...] = JOINT_NAMES
+) -> dict[str, object]:
+    """Mean absolute joint-angle error in degrees per joint (by name) and over all joints and frames.
+
+    ``pred_pose, true_pose (F, 27)`` (leading dims flattened). Returns
+    ``{"mean_deg": float, "per_joint_deg": {name: float}}``.
+    """
+    err = joint_angle_errors(pred_pose, true_pose).reshape(-1, 21).to(torch.float64)
+    if len(names) != 21:
+        raise ShapeError(f"names: expected 21 joint names, got {len(names)}")
+    if err.shape[0] == 0:
+        return {"mean_deg": 0.0, "per_joint_deg": dict.fromkeys(names, 0.0)}
+    per = torch.rad2deg(err.mean(0)).tolist()
+    return {"mean_deg": float(torch.rad2deg(err.mean())), "per_joint_deg": dict(zip(names, per))}
+
+
+def summarize(
+    pred_keypoints: torch.Tensor,
+    true_keypoints: torch.Tensor,
+    pred_pose: torch.Tensor | None = None,
+    true_pose: torch.Tensor | None = None,
+    thresholds=None,
+    failure_threshold: float = 0.020,
+) -> dict[str, object]:
+    """Every metric of one set of frames as a JSON-ready dict (millimetres, degrees).
+
+    Args:
+        pred_keypoints, true_keypoints: ``(F, 21, 3)`` metres (leading dims flattened into frames).
+        pred_pose, true_pose: ``(F, 27)``, optional (both or neither): adds the joint-angle errors.
+        thresholds: of the worst-keypoint curve (metres), default 0 to 50 mm.
+        failure_threshold: a frame fails when its mean keypoint error exceeds this (metres).
+
+    Returns:
+        ``frames``; ``mean_mm`` (mean keypoint error over all keypoints and frames), ``median_mm`` and
+        ``worst_frame_mm`` (median and maximum over frames of the per-frame mean), ``max_mm`` (the largest
+        single keypoint error); ``per_keypoint_mm`` {keypoint name: mean}; ``curve`` {``thresholds_mm``,
+        ``fractions``} and ``auc`` (:func:`worst_keypoint_curve`); ``failure_rate`` and ``failure_threshold_mm``;
+        ``joint_angles`` (:func:`joint_angle_summary`) or None without poses.
+    """
+    err = keypoint_errors(pred_keypoints, true_keypoints).reshape(-1, 21).to(torch.float64)
+    if (pred_pose is None) != (true_pose is None):
+        raise TorchhandError("summarize: give both pred_pose and true_pose, or neither")
+    F = err.shape[0]
+    frame = err.mean(-1)
+    curve = worst_keypoint_curve(err, thresholds)
+    mm = 1e3
+    out: dict[str, object] = {
+        "frames": F,
+        "mean_mm": float(err.mean()) * mm if F else 0.0,
+        "median_mm": float(frame.median()) * mm if F else 0.0,
+        "worst_frame_mm": float(frame.max()) * mm if F else 0.0,
+        "max_mm": float(err.max()) * mm if F else 0.0,
+        "per_keypoint_mm": dict(zip(KEYPOINT_NAMES, (err.mean(0) * mm).tolist() if F else [0.0] * 21)),
+        "curve": {"thresholds_mm": (curve.thresholds * mm).tolist(), "fractions": curve.fractions.tolist()},
+        "auc": curve.auc,
+        "failure_rate": failure_rate(err, failure_threshold),
+        "failure_threshold_mm": failure_threshold * mm,
+        "joint_angles": None,
+    }
+    if pred_pose is not None:
+        n = pred_pose.numel() // 27
+        if n != F:
+            raise ShapeError(f"pred_pose: expected {F} frames like the keypoints, got {n}")
+        out["joint_angles"] = joint_angle_summary(pred_pose, true_pose)
+    return out

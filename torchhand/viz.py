@@ -1,0 +1,345 @@
+"""Figures of tracking results, written as PNG files with matplotlib's Agg renderer (headless).
+
+No ``pyplot``: every figure is a ``matplotlib.figure.Figure`` on its own Agg canvas, so importing this module
+never changes the backend of an interactive session. Each function takes tensors (or numpy arrays) and an output
+path, writes the PNG atomically (a temporary file beside the target, renamed onto it) and returns the path.
+
+- :func:`plot_ellipsoids`: the paper's figure 4, voxels as light dots with the estimated segment ellipsoids.
+- :func:`plot_joint_angles`: the paper's figure 5, true (dotted) and estimated (solid) joint angles over time.
+- :func:`plot_error_over_time`, :func:`plot_curve` (the worst-keypoint curve), :func:`plot_success`
+  (success rate against the size of a perturbation of the start, a convergence basin).
+
+Positions are drawn in millimetres and angles in degrees; inputs are in metres and radians.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from .errors import ShapeError, TorchhandError
+from .io_utils import atomic_path
+from .shape import JOINT_NAMES
+
+__all__ = [
+    "MIDDLE_RING_JOINTS",
+    "plot_ellipsoids",
+    "plot_joint_angles",
+    "plot_error_over_time",
+    "plot_curve",
+    "plot_success",
+]
+
+#: indices (into the 21 joints) of the middle and ring fingers' joints: the joints of the paper's figure 5
+MIDDLE_RING_JOINTS = tuple(i for i, n in enumerate(JOINT_NAMES) if n.startswith(("middle_", "ring_")))
+
+
+def _np(x, name: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+        x = x.double() if x.is_floating_point() else x
+        return x.numpy()
+    try:
+        return np.asarray(x)
+    except (TypeError, ValueError) as e:
+        raise TorchhandError(f"{name}: expected a tensor or an array, got {type(x).__name__}") from e
+
+
+def _shape(arr: np.ndarray, ndims: tuple[int, ...], tail: tuple[int, ...], name: str) -> None:
+    if arr.ndim not in ndims or tuple(arr.shape[arr.ndim - len(tail) :]) != tail:
+        spec = " or ".join("(" + ", ".join(["..."] * (n - len(tail)) + [str(t) for t in tail]) + ")" for n in ndims)
+        raise ShapeError(f"{name}: expected shape {spec}, got {tuple(arr.shape)}")
+
+
+def _figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=100)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the PNG an ordinary new file's permissions
+    return path
+
+
+def _per_frame(x, name: str, tail: tuple[int, ...]) -> list[np.ndarray]:
+    """A list of per-frame arrays from a list, one array ``tail`` or a stack ``(T, *tail)``."""
+    if isinstance(x, (list, tuple)):
+        out = [_np(v, f"{name}[{i}]") for i, v in enumerate(x)]
+        for i, a in enumerate(out):
+            _shape(a, (len(tail),), tail[1:] if tail[0] == -1 else tail, f"{name}[{i}]")
+        return out
+    a = _np(x, name)
+    fixed = tail[1:] if tail[0] == -1 else tail
+    _shape(a, (len(tail), len(tail) + 1), fixed, name)
+    return [a] if a.ndim == len(tail) else list(a)
+
+
+# ------------------------------------------------------------------------------------------ ellipsoids
+def _ellipsoid(mean: np.ndarray, cov: np.ndarray, sigma: float, n: int = 14):
+    """Surface grid ``(n, n//2+1)`` x 3 of the ``sigma`` ellipsoid of a Gaussian."""
+    lam, U = np.linalg.eigh(0.5 * (cov + cov.T))
+    A = U * (sigma * np.sqrt(np.clip(lam, 0.0, None)))[None, :]
+    u = np.linspace(0.0, 2.0 * math.pi, n)
+    v = np.linspace(0.0, math.pi, n // 2 + 1)
+    sphere = np.stack(
+        [np.outer(np.cos(u), np.sin(v)), np.outer(np.sin(u), np.sin(v)), np.outer(np.ones_like(u), np.cos(v))]
+    )
+    pts = np.einsum("ij,jab->iab", A, sphere) + mean[:, None, None]
+    return pts[0], pts[1], pts[2]
+
+
+def plot_ellipsoids(
+    points,
+    mask,
+    means,
+    covariances,
+    path: str | os.PathLike,
+    frames: Sequence[int] | None = None,
+    titles: Sequence[str] | None = None,
+    sigma: float = 2.0,
+    max_points: int = 4000,
+    columns: int = 3,
+) -> Path:
+    """The paper's figure 4: for several frames, the voxels as light dots and the segment ellipsoids.
+
+    Args:
+        points: ``(N, 3)`` one frame, ``(T, N, 3)`` or a list of ``(N_t, 3)``, metres.
+        mask: ``(N,)``, ``(T, N)``, a list of ``(N_t,)`` bool, or None (every point is real).
+        means: ``(K, 3)`` or ``(T, K, 3)`` or a list; covariances ``(K, 3, 3)`` or ``(T, K, 3, 3)`` or a list:
+            the estimated segment Gaussians (for example :meth:`HandModel.gaussians` of the estimates).
+        path: the PNG to write.
+        frames: which frames to draw (default all); titles: one per drawn frame (default ``"frame t"``).
+        sigma: the ellipsoids are the ``sigma``-standard-deviation surfaces (wireframes).
+        max_points: at most this many voxels are drawn per frame (an even subsample).
+        columns: subplots per row.
+
+    Returns:
+        ``path``.
+    """
+    pts = _per_frame(points, "points", (-1, 3))
+    mus = _per_frame(means, "means", (-1, 3))
+    sig = _per_frame(covariances, "covariances", (-1, 3, 3))
+    if mask is None:
+        msk = [np.ones(len(p), dtype=bool) for p in pts]
+    else:
+        msk = [m.astype(bool) for m in _per_frame(mask, "mask", (-1,))]
+    T = len(pts)
+    if not (len(msk) == len(mus) == len(sig) == T):
+        raise ShapeError(
+            f"expected as many frames of mask, means and covariances as of points ({T}), "
+            f"got {len(msk)}, {len(mus)} and {len(sig)}"
+        )
+    for t in range(T):
+        if msk[t].shape != pts[t].shape[:1]:
+            raise ShapeError(f"mask[{t}]: expected shape {pts[t].shape[:1]} like points, got {msk[t].shape}")
+        if mus[t].shape[0] != sig[t].shape[0]:
+            raise ShapeError(f"covariances[{t}]: expected {mus[t].shape[0]} like means, got {sig[t].shape[0]}")
+    frames = list(range(T)) if frames is None else [int(f) for f in frames]
+    if not frames or any(not 0 <= f < T for f in frames):
+        raise TorchhandError(f"frames: expected indices in [0, {T}), got {frames}")
+    if titles is not None and len(titles) != len(frames):
+        raise TorchhandError(f"titles: expected {len(frames)} titles, one per frame, got {len(titles)}")
+    cols = max(1, min(columns, len(frames)))
+    rows = math.ceil(len(frames) / cols)
+    fig = _figure(4.0 * cols, 4.0 * rows)
+    K = max(m.shape[0] for m in mus)
+    colours = [_colour(k) for k in range(K)]
+    for i, t in enumerate(frames):
+        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+        p = pts[t][msk[t]] * 1e3
+        if len(p) > max_points:
+            p = p[np.linspace(0, len(p) - 1, max_points).astype(int)]
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2.0, c="0.45", alpha=0.35, linewidths=0, depthshade=False)
+        lo, hi = [], []
+        for k in range(mus[t].shape[0]):
+            x, y, z = _ellipsoid(mus[t][k] * 1e3, sig[t][k] * 1e6, sigma)
+            ax.plot_wireframe(x, y, z, color=colours[k], linewidth=0.4, alpha=0.8, rstride=1, cstride=1)
+            lo.append([x.min(), y.min(), z.min()])
+            hi.append([x.max(), y.max(), z.max()])
+        if len(p):
+            lo.append(p.min(0))
+            hi.append(p.max(0))
+        lo, hi = np.min(lo, 0), np.max(hi, 0)
+        centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1.0)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_zlim(centre[2] - half, centre[2] + half)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_xlabel("x (mm)", fontsize=7)
+        ax.set_ylabel("y (mm)", fontsize=7)
+        ax.set_zlabel("z (mm)", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.set_title(titles[i] if titles is not None else f"frame {t}", fontsize=9, pad=0)
+    fig.subplots_adjust(left=0.02, right=0.95, bottom=0.04, top=0.93, wspace=0.1, hspace=0.15)
+    return _save(fig, path)
+
+
+def _colour(k: int):
+    """A distinct colour for segment ``k`` (tab20)."""
+    import matplotlib
+
+    return matplotlib.colormaps["tab20"](k % 20)
+
+
+# ------------------------------------------------------------------------------------------ joint angles
+def plot_joint_angles(
+    true_pose,
+    est_pose,
+    path: str | os.PathLike,
+    joint_indices: Sequence[int] = MIDDLE_RING_JOINTS,
+    joint_names: Sequence[str] = JOINT_NAMES,
+    columns: int = 4,
+) -> Path:
+    """The paper's figure 5: joint angles over time, true dotted and estimated solid, one subplot per joint.
+
+    Args:
+        true_pose: ``(T, 27)`` ground-truth poses (radians for the joints).
+        est_pose: ``(T, 27)`` estimates, or a dict ``{label: (T, 27)}`` of several methods.
+        path: the PNG to write.
+        joint_indices: which joints, as indices into the 21 joints (default the middle and ring fingers').
+        joint_names: the 21 joint names used as subplot titles.
+        columns: subplots per row.
+
+    Returns:
+        ``path``.
+    """
+    truth = _np(true_pose, "true_pose")
+    _shape(truth, (2,), (27,), "true_pose")
+    est = dict(est_pose) if isinstance(est_pose, Mapping) else {"estimated": est_pose}
+    if not est:
+        raise TorchhandError("est_pose: expected at least one set of poses")
+    est = {str(k): _np(v, f"est_pose[{k!r}]") for k, v in est.items()}
+    for k, v in est.items():
+        if v.shape != truth.shape:
+            raise ShapeError(f"est_pose[{k!r}]: expected shape {truth.shape} like true_pose, got {v.shape}")
+    idx = [int(j) for j in joint_indices]
+    if not idx or any(not 0 <= j < 21 for j in idx):
+        raise TorchhandError(f"joint_indices: expected indices into the 21 joints, got {idx}")
+    if len(joint_names) != 21:
+        raise TorchhandError(f"joint_names: expected 21 names, got {len(joint_names)}")
+    cols = max(1, min(columns, len(idx)))
+    rows = math.ceil(len(idx) / cols)
+    fig = _figure(3.2 * cols, 2.4 * rows + 0.6)
+    t = np.arange(truth.shape[0])
+    for i, j in enumerate(idx):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        ax.plot(t, np.degrees(truth[:, 6 + j]), "k:", linewidth=1.5, label="true")
+        for n, (label, v) in enumerate(est.items()):
+            ax.plot(t, np.degrees(v[:, 6 + j]), "-", color=f"C{n}", linewidth=1.2, label=label)
+        ax.set_title(joint_names[j], fontsize=9)
+        ax.tick_params(labelsize=7)
+        if i % cols == 0:
+            ax.set_ylabel("angle (deg)", fontsize=8)
+        if i >= len(idx) - cols:
+            ax.set_xlabel("frame", fontsize=8)
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
+    return _save(fig, path)
+
+
+# ------------------------------------------------------------------------------------------ lines
+def _series(data: Mapping, name: str) -> dict[str, np.ndarray]:
+    if not isinstance(data, Mapping) or not data:
+        raise TorchhandError(f"{name}: expected a non-empty dict of label -> values")
+    return {str(k): _np(v, f"{name}[{k!r}]") for k, v in data.items()}
+
+
+def plot_error_over_time(
+    errors: Mapping[str, object],
+    path: str | os.PathLike,
+    ylabel: str = "mean keypoint error (mm)",
+    title: str | None = None,
+) -> Path:
+    """Lines of a per-frame quantity: ``errors`` is ``{label: (T,)}`` (already in the unit of ``ylabel``)."""
+    series = _series(errors, "errors")
+    fig = _figure(6.4, 3.6)
+    ax = fig.add_subplot(1, 1, 1)
+    for n, (label, e) in enumerate(series.items()):
+        if e.ndim != 1:
+            raise ShapeError(f"errors[{label!r}]: expected shape (T,), got {e.shape}")
+        ax.plot(np.arange(len(e)), e, "-", color=f"C{n}", linewidth=1.2, label=label)
+    ax.set_xlabel("frame")
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_curve(
+    curves: Mapping[str, tuple[object, object]],
+    path: str | os.PathLike,
+    title: str | None = None,
+    xlabel: str = "worst keypoint error threshold (mm)",
+    ylabel: str = "fraction of frames",
+) -> Path:
+    """The worst-keypoint curve of several results: ``curves`` is ``{label: (thresholds_mm (M,), fractions (M,))}``."""
+    if not isinstance(curves, Mapping) or not curves:
+        raise TorchhandError("curves: expected a non-empty dict of label -> (thresholds_mm, fractions)")
+    fig = _figure(5.0, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    for n, (label, xy) in enumerate(curves.items()):
+        try:
+            x, y = xy
+        except (TypeError, ValueError) as e:
+            raise TorchhandError(f"curves[{label!r}]: expected a pair (thresholds_mm, fractions)") from e
+        x, y = _np(x, f"curves[{label!r}][0]"), _np(y, f"curves[{label!r}][1]")
+        if x.ndim != 1 or x.shape != y.shape:
+            raise ShapeError(f"curves[{label!r}]: expected two arrays of shape (M,), got {x.shape} and {y.shape}")
+        ax.plot(x, y, "-", color=f"C{n}", linewidth=1.5, label=str(label))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_success(
+    perturbations,
+    success: Mapping[str, object],
+    path: str | os.PathLike,
+    xlabel: str = "perturbation of the start",
+    ylabel: str = "success rate",
+    title: str | None = None,
+) -> Path:
+    """A convergence-basin plot: success rate ``{label: (P,)}`` in [0, 1] against ``perturbations (P,)``."""
+    x = _np(perturbations, "perturbations")
+    if x.ndim != 1:
+        raise ShapeError(f"perturbations: expected shape (P,), got {x.shape}")
+    series = _series(success, "success")
+    fig = _figure(5.0, 4.0)
+    ax = fig.add_subplot(1, 1, 1)
+    for n, (label, y) in enumerate(series.items()):
+        if y.shape != x.shape:
+            raise ShapeError(f"success[{label!r}]: expected shape {x.shape} like perturbations, got {y.shape}")
+        ax.plot(x, y, "o-", color=f"C{n}", linewidth=1.2, markersize=4, label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
