@@ -28,3 +28,38 @@ def test_model_bad_hand_file_is_one_line(capsys, tmp_path):
     assert main(["model", "--hand", str(bad)]) == 1
     err = capsys.readouterr().err
     assert err.startswith("torchhand model: error:") and err.count("\n") == 1
+
+
+def test_simulate_carve_track_round_trip(tmp_path, capsys):
+    import torch
+
+    from torchhand.io import read_result, read_sequence
+
+    torch.set_num_threads(1)
+    seq = tmp_path / "wave.h5"
+    args = ["simulate", "--motion", "random", "--frames", "5", "--voxel-size", "0.005", "--cameras", "3"]
+    assert main([*args, "--resolution", "64", "--out", str(seq)]) == 0
+    s = read_sequence(seq)
+    assert s.num_frames == 5 and s.points is not None and s.silhouettes.shape[1] == 3
+    carved = tmp_path / "carved.h5"
+    assert main(["carve", str(seq), "--out", str(carved), "--voxel-size", "0.005"]) == 0
+    assert read_sequence(carved).labels is None
+    res = tmp_path / "res.h5"
+    assert main(["track", str(seq), "--out", str(res), "--init", "keypoints"]) == 0
+    out = capsys.readouterr().out
+    assert "mean keypoint error" in out
+    r = read_result(res)
+    assert r["pose"].shape == (5, 27) and r["attrs"]["method"] == "exact"
+    err = (r["keypoints"] - s.keypoints).norm(dim=-1).mean()
+    assert err < 0.003
+
+
+def test_simulate_and_track_errors(tmp_path, capsys):
+    assert main(["simulate", "--poses", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x.h5")]) == 1
+    assert capsys.readouterr().err.count("\n") == 1
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    assert main(["track", str(bad), "--out", str(tmp_path / "r.h5")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("torchhand track: error:") and err.count("\n") == 1
+    assert not (tmp_path / "r.h5").exists()

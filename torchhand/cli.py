@@ -278,11 +278,50 @@ def _run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- demo
+def _add_demo(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default="demo_out", help="folder for results.json and the figures")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--frames", type=int, default=50, help="frames of the wave to use (5 to 50)")
+    p.add_argument("--voxel-size", type=float, default=0.003)
+    p.add_argument("--cameras", type=int, default=8)
+
+
+def _run_demo(args: argparse.Namespace) -> int:
+    from .demo import DemoConfig, run_demo
+
+    if not 5 <= args.frames <= 50:
+        raise CliError(f"--frames must be between 5 and 50, got {args.frames}")
+    if args.cameras < 2:
+        raise CliError(f"--cameras must be >= 2, got {args.cameras}")
+    run_demo(DemoConfig(args.out, args.device, args.frames, args.voxel_size, args.cameras))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- bench
+def _add_bench(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")
+    p.add_argument("--json", metavar="PATH", help="write the results here (default: DIR/bench_<device>.json)")
+    p.add_argument("--out", metavar="DIR", default="out", help="folder of the JSON and the baseline plot")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from .bench import BenchConfig, run
+
+    cfg = BenchConfig.for_device(args.device, quick=args.quick, threads=args.threads)
+    run(cfg, json_path=args.json, out_dir=args.out)
+    return 0
+
+
 COMMANDS = [
+    ("demo", "run the paper's wave experiment on built-in data: table, figures, results.json", _add_demo, _run_demo),
     ("model", "show the hand model: parameters, limits, segments, keypoints", _add_model, _run_model),
     ("simulate", "simulate a sequence: motion, cameras, silhouettes, voxels -> SEQ.h5", _add_simulate, _run_simulate),
     ("carve", "add visual-hull voxels carved from a sequence's silhouettes", _add_carve, _run_carve),
     ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
+    ("bench", "benchmark carving and ECM tracking against batch size, beside an Adam baseline", _add_bench, _run_bench),
     ("eval", "track many sequence files and score them against ground truth -> REPORT_DIR", _add_eval, _run_eval),
 ]
 

@@ -1,0 +1,124 @@
+"""``torchhand demo``: the paper's experiment on built-in data, end to end, in well under a minute on a CPU.
+
+Simulates the paper's 50-frame wave twice (filled-cylinder voxels; silhouettes from 8 cameras carved into a
+visual hull), tracks both with the exact and the paper M-step, prints a table and writes figures and
+``results.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from . import motions
+from .benchmark import machine_info, print_table
+from .cameras import default_rig
+from .ecm import ECMConfig
+from .io_utils import atomic_write_text
+from .metrics import summarize
+from .model import HandModel
+from .simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
+from .tracker import track
+
+__all__ = ["DemoConfig", "run_demo"]
+
+PAPER_SECONDS_PER_FRAME = 6.46
+
+
+@dataclass
+class DemoConfig:
+    out: str = "demo_out"
+    device: str = "cpu"
+    frames: int = 50
+    voxel_size: float = 0.003
+    cameras: int = 8
+    resolution: int = 256
+    methods: tuple[str, ...] = ("exact", "paper")
+
+
+def run_demo(config: DemoConfig) -> dict:
+    """Run the demo; returns the results dict also written to ``<out>/results.json``."""
+    from . import viz
+
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = torch.device(config.device)
+    model = HandModel().to(dev)
+    gt = motions.wave(model, 50)[: config.frames]
+    steps = tqdm(total=2 + 2 * len(config.methods), desc="demo", unit="step")
+    steps.set_postfix_str("filled cylinders")
+    pts, mask, _ = simulate_voxels(model, gt, SimulationConfig(voxel_size=config.voxel_size))
+    steps.update()
+    steps.set_postfix_str(f"{config.cameras} silhouettes -> visual hull")
+    rig = default_rig(config.cameras, resolution=config.resolution, dtype=model.dtype, device=dev)
+    sil = render_sequence(model, gt, rig)
+    hull, hmask, _ = visual_hull(sil, rig, config.voxel_size, dilate=1)
+    steps.update()
+    variants = {"cylinders": (pts, mask), f"hull ({config.cameras} cameras)": (hull.to(model.dtype), hmask)}
+    rows, tracks = [], {}
+    for variant, (p, m) in variants.items():
+        for method in config.methods:
+            steps.set_postfix_str(f"{variant}, {method}")
+            t0 = time.perf_counter()
+            res = track(model, p[None], m[None], init_pose=gt[:1], config=ECMConfig(method=method))
+            sec = time.perf_counter() - t0
+            s = summarize(res.keypoints[0], model.keypoints(gt), res.pose[0], gt)
+            tracks[(variant, method)] = res
+            rows.append(
+                {
+                    "variant": variant,
+                    "method": method,
+                    "voxels": int(m.sum(-1).float().mean()),
+                    "mean_mm": s["mean_mm"],
+                    "median_mm": s["median_mm"],
+                    "worst_mm": s["worst_frame_mm"],
+                    "angle_deg": s["joint_angles"]["mean_deg"],
+                    "frames_per_s": config.frames / sec,
+                    "x_paper_speed": PAPER_SECONDS_PER_FRAME * config.frames / sec,
+                    "em_iters": res.iterations.float().mean().item(),
+                }
+            )
+            steps.update()
+    steps.close()
+    print_table(rows, list(rows[0]), title=f"\nwave, {config.frames} frames, frame 0 from the true pose ({dev})")
+
+    # figures
+    exact = tracks[("cylinders", "exact")]
+    show = sorted({0, config.frames // 5, 2 * config.frames // 5, 3 * config.frames // 5, config.frames - 1})[:6]
+    means, covs = model.gaussians(exact.pose[0, show])
+    figs = {
+        "ellipsoids": viz.plot_ellipsoids(
+            pts[show].cpu(), mask[show].cpu(), means.cpu(), covs.cpu(), out / "ellipsoids.png",
+            titles=[f"frame {t}" for t in show],
+        ),
+        "joint_angles": viz.plot_joint_angles(
+            gt.cpu(), {f"{v}, {m}": r.pose[0].cpu() for (v, m), r in tracks.items() if v == "cylinders"},
+            out / "joint_angles.png",
+        ),
+        "keypoint_error": viz.plot_error_over_time(
+            {f"{v}, {m}": ((r.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1) * 1e3).cpu()
+             for (v, m), r in tracks.items()},
+            out / "keypoint_error.png",
+        ),
+    }  # fmt: skip
+    results = {
+        "format": "torchhand.demo",
+        "frames": config.frames,
+        "voxel_size": config.voxel_size,
+        "cameras": config.cameras,
+        "device": str(dev),
+        "paper_seconds_per_frame": PAPER_SECONDS_PER_FRAME,
+        "rows": rows,
+        "figures": {k: str(v) for k, v in figs.items()},
+        "machine": machine_info(),
+    }
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2, allow_nan=False) + "\n")
+    print(f"\nwrote {out / 'results.json'} and figures: " + ", ".join(str(p) for p in figs.values()))
+    assert all(math.isfinite(r["mean_mm"]) for r in rows)
+    return results
