@@ -35,6 +35,8 @@ class ECMConfig:
         outlier_weight: its starting mixing weight.
         weight_floor: a segment's weight never falls below this fraction of its volume share.
         prior_weight: pull of the joint angles towards the frame's starting pose (per radian^2).
+        relaxation: the exact loop's Gauss-Newton steps are over-relaxed by this factor (a rejected trial
+            falls back with more damping), which speeds up EM's linear convergence.
         support_weight: extra pull on the joints of a segment with fewer voxels than its volume predicts, per
             missing voxel (see :func:`torchhand.mstep.prior_weights`).
         extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
@@ -51,13 +53,14 @@ class ECMConfig:
     method: str = "exact"
     max_iters: int = 30
     tol: float = 1e-2
-    step_tol: float = 1e-3
+    step_tol: float = 2e-3
     m_iters: int = 3
     outliers: bool = True
     outlier_weight: float = 0.05
     weight_floor: float = 0.25
     prior_weight: float = 1.0
     support_weight: float = 10.0
+    relaxation: float = 1.5
     extra_variance: float = 0.0
     outlier_density: str = "occupied"
     outlier_cap: float = 1.0
@@ -241,7 +244,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
         done = done | conv
         if bool(done.all()):
             break
-        trial = model.clamp(retract_pose(pose_acc, step))
+        trial = model.clamp(retract_pose(pose_acc, step * config.relaxation))
         pose = torch.where(done[:, None], pose_acc, trial)
     return pose_acc, log_weights, loglik, iters, converged
 

@@ -28,17 +28,33 @@ def exp(omega: torch.Tensor) -> torch.Tensor:
     theta = theta2_safe.sqrt()
     a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
     b = torch.where(small, 0.5 - theta2 / 24.0, (1.0 - torch.cos(theta)) / theta2_safe)
+    # [w]_x^2 = w w^T - |w|^2 I
     K = skew(omega)
-    eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(K)
-    return eye + a[..., None] * K + b[..., None] * (K @ K)
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
+    outer = omega[..., :, None] * omega[..., None, :]
+    return (1 - b * theta2)[..., None] * eye + a[..., None] * K + b[..., None] * outer
 
 
 def log(R: torch.Tensor) -> torch.Tensor:
     """Axis-angle vectors ``(..., 3)`` of rotation matrices ``R (..., 3, 3)``, angle in ``[0, pi]``.
 
-    Goes through a unit quaternion chosen by its largest component, which is stable for every angle
-    including ``pi``.
+    The angle comes from ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)`` with a series near zero; where any angle
+    exceeds about 150 degrees (the axis is then ill-conditioned in that formula), the batch goes through a unit
+    quaternion chosen by its largest component instead, which is stable for every angle including ``pi``.
     """
+    v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1)
+    if bool((c < -0.85).any()):
+        return _log_quaternion(R)
+    s2 = 0.5 * v.norm(dim=-1)  # sin(angle)
+    angle = torch.atan2(s2, c)
+    small = s2 < 1e-6
+    factor = torch.where(small, 0.5 + angle * angle / 12, angle / (2 * torch.where(small, torch.ones_like(s2), s2)))
+    return v * factor[..., None]
+
+
+def _log_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """:func:`log` through a unit quaternion (stable near ``pi``)."""
     m = R
     trace = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     # four candidate quaternions (w, x, y, z) scaled by 4*q_k; pick the best-conditioned one
