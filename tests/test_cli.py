@@ -63,3 +63,21 @@ def test_simulate_and_track_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("torchhand track: error:") and err.count("\n") == 1
     assert not (tmp_path / "r.h5").exists()
+
+
+def test_simulate_with_rig_file(tmp_path, capsys):
+    from torchhand.cameras import default_rig
+    from torchhand.io import read_sequence
+
+    rig = default_rig(3, resolution=48)
+    rig.save(tmp_path / "rig.json")
+    out = tmp_path / "s.h5"
+    assert (
+        main(["simulate", "--motion", "open", "--frames", "2", "--rig", str(tmp_path / "rig.json"), "--out", str(out)])
+        == 0
+    )
+    s = read_sequence(out)
+    assert s.silhouettes.shape[1:] == (3, 48, 48)
+    assert (tmp_path / "bad.json").write_text("{") and main(
+        ["simulate", "--rig", str(tmp_path / "bad.json"), "--out", str(tmp_path / "t.h5")]
+    ) == 1

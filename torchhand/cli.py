@@ -82,6 +82,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=50, help="number of frames (ignored with --poses)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--rig", metavar="RIG.json", help="a camera rig file (Cameras.save) instead of the default rig")
     p.add_argument("--resolution", type=int, default=256, help="image height = width in pixels")
     p.add_argument("--distance", type=float, default=0.45, help="camera distance from the hand (m)")
     p.add_argument("--voxel-size", type=float, default=0.003, help="metres")
@@ -135,10 +136,16 @@ def _run_simulate(args: argparse.Namespace) -> int:
         erode=args.erode, dilate=args.dilate, flip=args.flip, missing_camera=args.missing_camera,
         min_cameras=args.min_cameras, seed=args.seed,
     )  # fmt: skip
-    seq = simulate_sequence(model, poses, cfg)
+    cameras = None
+    if args.rig:
+        from .cameras import Cameras
+
+        cameras = Cameras.load(args.rig)
+    seq = simulate_sequence(model, poses, cfg, cameras=cameras)
     write_sequence(args.out, seq)
     n = "no" if seq.mask is None else f"{seq.mask.sum(1).float().mean():.0f} mean"
-    print(f"wrote {args.out}: {seq.num_frames} frames, {args.cameras} cameras, {n} voxels per frame ({args.voxels})")
+    n_cams = seq.cameras_K.shape[0]
+    print(f"wrote {args.out}: {seq.num_frames} frames, {n_cams} cameras, {n} voxels per frame ({args.voxels})")
     return 0
 
 
