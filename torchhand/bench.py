@@ -372,7 +372,8 @@ class ChamferFit:
 
     Nearest neighbours are found without gradient from one ``(B, n, n)`` squared-distance matrix (a batched
     matmul) and the distances to them are then differentiated: the same loss and gradient as ``torch.cdist``
-    followed by ``min``, whose CPU backward took ~300 ms for 8 x 1000 x 1000 points against ~10 ms here.
+    followed by ``min``, whose slow CPU backward made that ~180 ms per step for 8 frames x 1000 x 1000 points
+    (one thread) against ~80 ms here; posing the points (FK forward and backward) takes ~3 ms of that.
     """
 
     def __init__(self, model: HandModel, voxel_size: float = 0.002):
@@ -675,8 +676,8 @@ def _print(result: dict) -> None:
     cols = ["grid", "batch", "voxels_per_frame", "occupied_per_frame", "ms_per_frame", "ms_per_frame_iqr",
             "frames_per_s", "repeats"]  # fmt: skip
     print_table(result["carving"], cols, title=f"\ncarving: {c['cameras']} cameras x {c['resolution']}^2 px")
-    cols = ["method", "voxel_size_mm", "batch", "voxels_per_frame", "ms_per_frame", "ms_per_frame_iqr",
-            "frames_per_s", "iterations_mean", "converged_frac", "init_err_mm", "kp_err_mm", "kp_err_mm_max"]  # fmt: skip
+    cols = ["method", "voxel_size_mm", "batch", "voxels_per_frame", "ms_per_frame", "ms_per_frame_iqr", "frames_per_s",
+            "iterations_mean", "converged_frac", "init_err_mm", "kp_err_mm", "kp_err_mm_max"]  # fmt: skip
     print_table(result["tracking"], cols, title="\ntracking: one ECM fit per frame (ECMConfig defaults)")
     b = result["baseline"]
     print(
