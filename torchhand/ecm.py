@@ -14,7 +14,7 @@ from .model import HandModel, retract_pose
 from .mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
 from .solver import damped_step
 
-__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "WIDE_BASIN"]
+__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "estimate_voxel_size", "WIDE_BASIN"]
 
 #: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
 WIDE_BASIN = (1e-4, 2.5e-5)
@@ -37,6 +37,8 @@ class ECMConfig:
         prior_weight: pull of the joint angles towards the frame's starting pose (per radian^2).
         relaxation: the exact loop's Gauss-Newton steps are over-relaxed by this factor (a rejected trial
             falls back with more damping), which speeds up EM's linear convergence.
+        compact_fraction: the exact loop drops converged frames from its working batch once fewer than this
+            fraction of it are still iterating.
         support_weight: extra pull on the joints of a segment with fewer voxels than its volume predicts, per
             missing voxel (see :func:`torchhand.mstep.prior_weights`).
         extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
@@ -47,7 +49,8 @@ class ECMConfig:
         outlier_cap: the outlier weight's upper bound (1 = none).
         coarse_to_fine: extra variances (m^2) of stages run first, each to convergence, with the box outlier
             density: blurred segments widen the basin of convergence for far-off starts (``WIDE_BASIN``).
-        voxel_size: voxel edge for the occupied density (default: estimated from the voxels' spacing).
+        voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
+            from the voxels' spacing, :func:`estimate_voxel_size`).
     """
 
     method: str = "exact"
@@ -61,11 +64,12 @@ class ECMConfig:
     prior_weight: float = 1.0
     support_weight: float = 10.0
     relaxation: float = 1.5
+    compact_fraction: float = 0.75
     extra_variance: float = 0.0
     outlier_density: str = "occupied"
     outlier_cap: float = 1.0
     coarse_to_fine: tuple[float, ...] = ()
-    voxel_size: float | None = None
+    voxel_size: float | torch.Tensor | None = None
 
     def __post_init__(self):
         if self.outlier_density not in ("box", "occupied"):
@@ -151,7 +155,7 @@ def ecm(
         box = outlier_log_density(pts, mask)
         final = box
         if config.outlier_density == "occupied":
-            vs = config.voxel_size or _voxel_size(pts, mask)
+            vs = estimate_voxel_size(pts, mask) if config.voxel_size is None else config.voxel_size
             final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * vs**3))
         stages = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
     feats = _features(pts)
@@ -175,16 +179,17 @@ def ecm(
     return pose, log_weights, info
 
 
-def _voxel_size(pts: torch.Tensor, mask: torch.Tensor, sample: int = 128) -> torch.Tensor:
-    """Typical voxel spacing ``(B,)``: the median nearest-neighbour distance of a few voxels per frame."""
-    B, N, _ = pts.shape
-    idx = torch.linspace(0, N - 1, min(sample, N), device=pts.device).long()
-    q = pts[:, idx]  # (B, s, 3)
-    d = torch.cdist(q, pts)  # (B, s, N)
-    d = torch.where(mask[:, None, :], d, torch.full_like(d, float("inf")))
-    d = torch.where(d < 1e-9, torch.full_like(d, float("inf")), d)  # the voxel itself
+def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 24) -> torch.Tensor:
+    """Typical voxel spacing ``(B,)`` of ``points (B, N, 3)``: the median nearest-neighbour distance of a few
+    voxels per frame (0.003 for an empty frame)."""
+    B, N, _ = points.shape
+    if N == 0:
+        return points.new_full((B,), 0.003)
+    idx = torch.linspace(0, N - 1, min(sample, N), device=points.device).long()
+    d = torch.cdist(points[:, idx], points)  # (B, s, N)
+    d.masked_fill_(~mask[:, None, :] | (d < 1e-9), float("inf"))  # padding and the voxel itself
     nn = d.amin(-1)
-    nn = torch.where(mask[:, idx] & torch.isfinite(nn), nn, torch.full_like(nn, float("nan")))
+    nn.masked_fill_(~mask[:, idx] | ~torch.isfinite(nn), float("nan"))
     v = nn.nanmedian(-1).values
     return torch.where(torch.isfinite(v), v, torch.full_like(v, 0.003))
 
@@ -206,47 +211,70 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
     accepted trial's sufficient statistics give the exact M-step objective, linearised at the trial with the
     same kinematics; a damped Gauss-Newton step on it proposes the next trial. A rejected trial is retried from
     the last accepted linearisation with more damping, so the objective never decreases.
+
+    Converged elements leave the working set: when fewer than ``compact_fraction`` of it are still active, the
+    batch is compacted, so a few hard frames do not keep the whole batch iterating.
     """
     B = pose.shape[0]
     dev, dt = pose.device, pose.dtype
-    iters = torch.zeros(B, dtype=torch.long, device=dev)
-    converged = torch.zeros(B, dtype=torch.bool, device=dev)
-    best = torch.full((B,), -math.inf, dtype=dt, device=dev)
-    loglik = torch.full((B,), -math.inf, dtype=dt, device=dev)
-    lam = torch.full((B,), 1e-3, dtype=dt, device=dev)
-    pose_acc = pose.clone()
-    r_acc = J_acc = None
-    for _ in range(config.max_iters):
-        st = model._state(pose, True)
+    out_pose, out_lw = pose.clone(), log_weights.clone()
+    out_ll = torch.full((B,), -math.inf, dtype=dt, device=dev)
+    out_iters = torch.zeros(B, dtype=torch.long, device=dev)
+    out_conv = torch.zeros(B, dtype=torch.bool, device=dev)
+    W = (~done).nonzero().squeeze(1)
+    w = {
+        "feats": feats[W], "mask": mask[W], "prior": prior_pose[W], "n_valid": n_valid[W],
+        "olog": None if olog is None else olog[W], "pose": pose[W], "pose_acc": pose[W], "lw": log_weights[W],
+        "best": torch.full((len(W),), -math.inf, dtype=dt, device=dev),
+        "loglik": torch.full((len(W),), -math.inf, dtype=dt, device=dev),
+        "lam": torch.full((len(W),), 1e-3, dtype=dt, device=dev),
+        "iters": torch.zeros(len(W), dtype=torch.long, device=dev),
+        "conv": torch.zeros(len(W), dtype=torch.bool, device=dev),
+        "r_acc": None, "J_acc": None,
+    }  # fmt: skip
+
+    def write_back():
+        out_pose[W], out_lw[W], out_ll[W] = w["pose_acc"], w["lw"], w["loglik"]
+        out_iters[W], out_conv[W] = w["iters"], w["conv"]
+
+    for _ in range(config.max_iters if len(W) else 0):
+        pose_w, prior_w = w["pose"], w["prior"]
+        st = model._state(pose_w, True)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-        resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
-        stats = _statistics_kn(feats, resp)
+        resp, resp_out, ll = _e_step_kn(w["feats"], w["mask"], st.means, P, logdet, w["lw"], w["olog"])
+        stats = _statistics_kn(w["feats"], resp)
         pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
-        obj = ll + _prior_logpdf(pose, prior_pose, pw)
-        active = ~done
-        accept = active & (obj >= best)
-        gain = (obj - best) / n_valid.clamp(min=1)
-        r, J = ExactObjective(model, stats, prior_pose, pw, config.extra_variance)(pose, st)
-        if r_acc is None:
-            r_acc, J_acc = r, J
-        r_acc = torch.where(accept[:, None], r, r_acc)
-        J_acc = torch.where(accept[:, None, None], J, J_acc)
-        pose_acc = torch.where(accept[:, None], pose, pose_acc)
-        log_weights = torch.where(accept[:, None], update_log_weights(_counts(resp, resp_out), floor, cap), log_weights)
-        loglik = torch.where(accept, ll, loglik)
-        best = torch.where(accept, obj, best)
-        lam = torch.where(accept, (lam / 3).clamp(min=1e-7), lam * 4)
-        iters = iters + active.long()
-        step = damped_step(r_acc, J_acc, lam, pose_acc, model.lower, model.upper)
+        obj = ll + _prior_logpdf(pose_w, prior_w, pw)
+        active = ~w["conv"]
+        accept = active & (obj >= w["best"])
+        gain = (obj - w["best"]) / w["n_valid"].clamp(min=1)
+        r, J = ExactObjective(model, stats, prior_w, pw, config.extra_variance)(pose_w, st)
+        if w["r_acc"] is None:
+            w["r_acc"], w["J_acc"] = r, J
+        w["r_acc"] = torch.where(accept[:, None], r, w["r_acc"])
+        w["J_acc"] = torch.where(accept[:, None, None], J, w["J_acc"])
+        w["pose_acc"] = torch.where(accept[:, None], pose_w, w["pose_acc"])
+        new_lw = update_log_weights(_counts(resp, resp_out), floor, cap)
+        w["lw"] = torch.where(accept[:, None], new_lw, w["lw"])
+        w["loglik"] = torch.where(accept, ll, w["loglik"])
+        w["best"] = torch.where(accept, obj, w["best"])
+        w["lam"] = torch.where(accept, (w["lam"] / 3).clamp(min=1e-7), w["lam"] * 4)
+        w["iters"] = w["iters"] + active.long()
+        step = damped_step(w["r_acc"], w["J_acc"], w["lam"], w["pose_acc"], model.lower, model.upper)
         small = step.abs().amax(-1) < config.step_tol
-        conv = active & ((accept & (gain < config.tol) & small) | (lam > 1e6))
-        converged = converged | conv
-        done = done | conv
-        if bool(done.all()):
+        w["conv"] = w["conv"] | (active & ((accept & (gain < config.tol) & small) | (w["lam"] > 1e6)))
+        if bool(w["conv"].all()):
             break
-        trial = model.clamp(retract_pose(pose_acc, step * config.relaxation))
-        pose = torch.where(done[:, None], pose_acc, trial)
-    return pose_acc, log_weights, loglik, iters, converged
+        trial = model.clamp(retract_pose(w["pose_acc"], step * config.relaxation))
+        w["pose"] = torch.where(w["conv"][:, None], w["pose_acc"], trial)
+        still = ~w["conv"]
+        if int(still.sum()) < config.compact_fraction * len(W):
+            write_back()
+            keep = still.nonzero().squeeze(1)
+            W = W[keep]
+            w = {k: (None if v is None else v[keep]) for k, v in w.items()}
+    write_back()
+    return out_pose, out_lw, out_ll, out_iters, out_conv
 
 
 def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, done, n_valid, config):

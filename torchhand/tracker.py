@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 from tqdm.auto import tqdm
 
 from . import so3
-from .ecm import ECMConfig, ecm
+from .ecm import ECMConfig, ecm, estimate_voxel_size
 from .errors import ShapeError, check_same_device, check_tensor
 from .model import HandModel
 
@@ -83,6 +84,9 @@ def track(
             raise ShapeError(f"init_keypoints: expected {S} sets, got {init_keypoints.shape[0]}")
         pose = model.fit_keypoints(init_keypoints.to(points.dtype))
     config = config or ECMConfig()
+    if config.outliers and config.outlier_density == "occupied" and config.voxel_size is None:
+        # the voxel spacing is a property of the sequence: estimate it once, from each sequence's frame 0
+        config = dataclasses.replace(config, voxel_size=estimate_voxel_size(points[:, 0], mask[:, 0].bool()))
     log_weights = None
     prev2 = None
     out = {k: [] for k in ("pose", "loglik", "iterations", "converged", "empty", "weights")}
