@@ -124,12 +124,13 @@ def extract_rotations(A: torch.Tensor, U: torch.Tensor, R_current: torch.Tensor,
 
 
 def prior_weights(model: HandModel, counts: torch.Tensor, prior_weight: float, support_weight: float):
-    """Per-joint prior weights ``(B, 21)``: ``prior_weight`` plus, for a joint whose segment has fewer voxels
-    than its volume share predicts, ``support_weight`` times the missing count. A segment without voxels thus
+    """Per-joint prior weights ``(B, 21)``: ``prior_weight`` plus, for a joint whose segment has fewer than half
+    the voxels its volume share predicts, ``support_weight`` times the shortfall. A segment without voxels thus
     keeps the joint angles it started the frame with."""
     share = model.segment_volumes / model.segment_volumes.sum()
     expected = share * counts.sum(-1, keepdim=True)  # (B, 16)
-    missing = (expected - counts).clamp(min=0)[:, model.joint_segment]  # (B, 21)
+    # only a real shortage counts: below half the expected voxels (partial views and bulges are normal)
+    missing = (0.5 * expected - counts).clamp(min=0)[:, model.joint_segment]  # (B, 21)
     return prior_weight + support_weight * missing
 
 
