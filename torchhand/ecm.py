@@ -64,7 +64,7 @@ class ECMConfig:
     prior_weight: float = 1.0
     support_weight: float = 10.0
     relaxation: float = 1.5
-    compact_fraction: float = 0.75
+    compact_fraction: float = 0.9
     extra_variance: float = 0.0
     outlier_density: str = "occupied"
     outlier_cap: float = 1.0
