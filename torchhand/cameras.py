@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ from torchhand.errors import (
     check_same_device,
     check_tensor,
 )
+from torchhand.io_utils import atomic_write_text
 
 __all__ = ["Cameras", "default_rig", "look_at", "check_visibility"]
 
@@ -290,18 +290,7 @@ class Cameras:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the rig as JSON, atomically (a temporary file in the same folder, then ``os.replace``)."""
-        path = Path(path)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(self.to_json())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write_text(path, self.to_json())
 
     @classmethod
     def load(

@@ -239,7 +239,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
 
     for _ in range(config.max_iters if len(W) else 0):
         pose_w, prior_w = w["pose"], w["prior"]
-        st = model._state(pose_w, True)
+        st = model._state(pose_w, "segments")
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, resp_out, ll = _e_step_kn(w["feats"], w["mask"], st.means, P, logdet, w["lw"], w["olog"])
         stats = _statistics_kn(w["feats"], resp)

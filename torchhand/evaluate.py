@@ -38,7 +38,7 @@ import torch
 
 from .ecm import ECMConfig
 from .errors import FileFormatError, TorchhandError
-from .io_utils import atomic_path
+from .io_utils import atomic_write_text
 
 __all__ = [
     "REPORT_FORMAT",
@@ -349,20 +349,8 @@ def _summary(records: list[dict], failure_threshold: float) -> dict:
     return out
 
 
-def _chmod_default(path: Path) -> None:
-    """Give a file from ``mkstemp`` (0600) the permissions of an ordinary new file (0666 less the umask)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    os.chmod(path, 0o666 & ~mask)
-
-
 def _write_text(path: Path, text: str) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        _chmod_default(tmp)
+    atomic_write_text(path, text)
 
 
 _CSV_COLUMNS = [

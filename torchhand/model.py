@@ -185,7 +185,8 @@ class HandModel(nn.Module):
 
     # ------------------------------------------------------------------ kinematics
     def state(self, pose: torch.Tensor, jacobians: bool = False, analytical_grad: bool = True) -> HandState:
-        """Forward kinematics of poses ``(B, 27)`` (flat batch), with the Jacobians when asked."""
+        """Forward kinematics of poses ``(B, 27)`` (flat batch), with the Jacobians when asked: ``True`` for all,
+        ``"keypoints"`` for the keypoints' only, ``"segments"`` for the segment means' and rotations' only."""
         pose = self._check_pose(pose)
         return self._state(pose, jacobians, analytical_grad)
 
@@ -207,9 +208,12 @@ class HandModel(nn.Module):
             if jacobians == "keypoints":
                 st.J_keypoints = point_jacobian(keypoints, self._point_joints[16:], axes, origins, R_palm, c)
                 return st
-            points = torch.cat([means, keypoints], 1)
-            J = point_jacobian(points, self._point_joints, axes, origins, R_palm, c)
-            st.J_means, st.J_keypoints = J[:, :16], J[:, 16:]
+            if jacobians == "segments":  # what the estimator needs: means and rotations only
+                st.J_means = point_jacobian(means, self._point_joints[:16], axes, origins, R_palm, c)
+            else:
+                points = torch.cat([means, keypoints], 1)
+                J = point_jacobian(points, self._point_joints, axes, origins, R_palm, c)
+                st.J_means, st.J_keypoints = J[:, :16], J[:, 16:]
             Jr = pose.new_zeros(pose.shape[0], 16, 3, 27)
             Jr[..., 3:6] = R_palm[:, None]
             Jr[..., 6:] = (axes[:, None] * self.segment_moved_by[None, :, :, None]).transpose(-1, -2)

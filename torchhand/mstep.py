@@ -200,7 +200,7 @@ def exact_m_step(
     objective = ExactObjective(model, stats, prior_pose, prior_weight, extra_variance)
 
     def residual(x):
-        return objective(x, model._state(x, True))
+        return objective(x, model._state(x, "segments"))
 
     return gauss_newton(residual, pose, retract_pose, model.lower, model.upper, max_iters=iters, rtol=0.0)
 
@@ -236,7 +236,7 @@ def paper_m_step(
     w_rot = w * lam[:, -1].sqrt() / position_scale  # (B, K)
 
     def residual(x):
-        st = model._state(x, True)
+        st = model._state(x, "segments")
         R = st.T_world_segment[..., :3, :3]
         r_pos = w_pos[..., None] * (st.means - m_target)
         J_pos = w_pos[..., None, None] * st.J_means
