@@ -71,6 +71,18 @@ def _save(fig: Figure, path: str | os.PathLike) -> Path:
     return path
 
 
+def _finish(fig: Figure, ax, path, xlabel: str, ylabel: str, title: str | None, legend_loc: str = "best") -> Path:
+    """Labels, grid, title and legend of a one-axes line plot, then save it."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    ax.legend(fontsize=8, loc=legend_loc)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _per_frame(x, name: str, tail: tuple[int, ...]) -> list[np.ndarray]:
     """A list of per-frame arrays from a list, one array ``tail`` or a stack ``(T, *tail)``."""
     if isinstance(x, (list, tuple)):
@@ -269,15 +281,8 @@ def plot_error_over_time(
         if e.ndim != 1:
             raise ShapeError(f"errors[{label!r}]: expected shape (T,), got {e.shape}")
         ax.plot(np.arange(len(e)), e, "-", color=f"C{n}", linewidth=1.2, label=label)
-    ax.set_xlabel("frame")
-    ax.set_ylabel(ylabel)
     ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, ax, path, "frame", ylabel, title)
 
 
 def plot_curve(
@@ -301,15 +306,8 @@ def plot_curve(
         if x.ndim != 1 or x.shape != y.shape:
             raise ShapeError(f"curves[{label!r}]: expected two arrays of shape (M,), got {x.shape} and {y.shape}")
         ax.plot(x, y, "-", color=f"C{n}", linewidth=1.5, label=str(label))
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.02)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, ax, path, xlabel, ylabel, title, legend_loc="lower right")
 
 
 def plot_success(
@@ -331,12 +329,5 @@ def plot_success(
         if y.shape != x.shape:
             raise ShapeError(f"success[{label!r}]: expected shape {x.shape} like perturbations, got {y.shape}")
         ax.plot(x, y, "o-", color=f"C{n}", linewidth=1.2, markersize=4, label=label)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
     ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    if title:
-        ax.set_title(title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, ax, path, xlabel, ylabel, title)
