@@ -42,7 +42,8 @@ class HandState:
     """Everything forward kinematics gives for a batch of poses (``B`` flattened).
 
     Attributes:
-        T_world_segment: ``(B, 16, 4, 4)``. means: ``(B, 16, 3)``. covariances: ``(B, 16, 3, 3)``.
+        T_world_segment: ``(B, 16, 4, 4)``. means: ``(B, 16, 3)``. covariances: ``(B, 16, 3, 3)`` (``None`` in
+        the estimator's ``"segments"`` mode).
         keypoints: ``(B, 21, 3)``.
         J_means: ``(B, 16, 3, 27)``, J_rotations: ``(B, 16, 3, 27)`` (world angular velocity per parameter),
         J_keypoints: ``(B, 21, 3, 27)``; ``None`` unless asked for.
@@ -50,7 +51,7 @@ class HandState:
 
     T_world_segment: torch.Tensor
     means: torch.Tensor
-    covariances: torch.Tensor
+    covariances: torch.Tensor | None
     keypoints: torch.Tensor
     J_means: torch.Tensor | None = None
     J_rotations: torch.Tensor | None = None
@@ -198,7 +199,8 @@ class HandModel(nn.Module):
         T_seg, T_kp, T_j = T_all[:, :16], T_all[:, 16:37], T_all[:, 37:]
         R = T_seg[..., :3, :3]
         means = (R @ self.segment_means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
-        covs = R @ self.segment_covariances_local @ R.transpose(-1, -2)
+        # the estimator builds its precisions from R itself: no covariances for it
+        covs = None if jacobians == "segments" else R @ self.segment_covariances_local @ R.transpose(-1, -2)
         keypoints = T_kp[..., :3, 3]
         st = HandState(T_seg, means, covs, keypoints)
         if jacobians:

@@ -90,7 +90,8 @@ def _log_quaternion(R: torch.Tensor) -> torch.Tensor:
 
 def compose_local(omega: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """Axis-angle of ``exp(omega) @ exp(delta)``: a local (body-frame) increment on the rotation manifold."""
-    return log(exp(omega) @ exp(delta))
+    both = exp(torch.stack([omega, delta]))  # one exponential for the two
+    return log(both[0] @ both[1])
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
