@@ -163,7 +163,13 @@ def main() -> None:
     try:
         from torchhand.viz import plot_success
 
-        plot_success([20 * s for s in scales], {f"{m} M-step": basin[m] for m in METHODS}, args.plot)
+        plot_success(
+            [20 * s for s in scales],
+            {f"{m} M-step": basin[m] for m in METHODS},
+            args.plot,
+            xlabel="max start error per joint (deg); palm rotation x1.5 deg, translation x1 mm",
+            title=f"success (<= 5 mm) of {trials} single-frame fits",
+        )
         print(f"wrote {args.plot}")
     except ImportError:  # pragma: no cover - viz arrives with the evaluation tools
         pass
