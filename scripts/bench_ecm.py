@@ -2,7 +2,9 @@
 
 Usage: python scripts/bench_ecm.py [--json out/bench_ecm.json] [--plot out/basin.png] [--quick] [--device D]
 
-Every row is measured for both M-steps in this one run. Keypoint error = mean Euclidean distance over the 21
+Every row is measured for both M-steps in this one run; tracking starts each frame from a constant-velocity
+prediction for ``exact`` (the tracker's default) and from the previous estimate for ``paper`` (the paper's
+protocol). Keypoint error = mean Euclidean distance over the 21
 keypoints; joint-angle error over the 21 joint angles.
 """
 
@@ -54,9 +56,11 @@ def wave_metrics(model, res, gt, seconds):
 
 
 def run_track(model, pts, mask, init, method, outliers=True):
+    """Track with one method's protocol: ``exact`` starts frames from a constant-velocity prediction (the
+    tracker's default), ``paper`` from the previous estimate, as the paper does."""
     cfg = ECMConfig(method=method, outliers=outliers)
     t0 = time.perf_counter()
-    res = track(model, pts, mask, init_pose=init, config=cfg)
+    res = track(model, pts, mask, init_pose=init, config=cfg, velocity=method == "exact")
     return res, time.perf_counter() - t0
 
 

@@ -174,7 +174,7 @@ def test_torchrun_two_processes_write_the_same_report(single, data, tmp_path):
 
 def test_cli_options_are_recorded(data, tmp_path, one_thread, capsys):
     argv = ["eval", str(data / "b_random.h5"), "--out", str(tmp_path), "--method", "paper", "--init", "keypoints",
-            "--no-outliers", "--velocity", "--dtype", "float32", "--batch-size", "0", "--no-plots"]  # fmt: skip
+            "--no-outliers", "--no-velocity", "--dtype", "float32", "--batch-size", "0", "--no-plots"]  # fmt: skip
     assert main(argv) == 0
     assert capsys.readouterr().out.startswith(f"wrote {tmp_path}/report.json: 1 sequences, 5 frames")
     r = json.loads((tmp_path / "report.json").read_text())
@@ -183,7 +183,7 @@ def test_cli_options_are_recorded(data, tmp_path, one_thread, capsys):
         "paper",
         "keypoints",
         False,
-        True,
+        False,
         "float32",
     )
     assert r["sequences"][0]["metrics"]["mean_mm"] < 10.0 and r["plots"] is None

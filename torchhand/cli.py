@@ -193,7 +193,11 @@ def _add_track(p: argparse.ArgumentParser) -> None:
     p.add_argument("--side", choices=["right", "left"], default="right")
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
-    p.add_argument("--velocity", action="store_true", help="start frames from a constant-velocity prediction")
+    p.add_argument(
+        "--no-velocity",
+        action="store_true",
+        help="start each frame from the previous pose, not a constant-velocity one",
+    )
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
 
 
@@ -226,7 +230,7 @@ def _run_track(args: argparse.Namespace) -> int:
         init["init_keypoints"] = seq.keypoints[:1].to(dev, model.dtype)
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
     t0 = time.perf_counter()
-    res = track(model, pts, msk, config=cfg, velocity=args.velocity, progress=True, **init)
+    res = track(model, pts, msk, config=cfg, velocity=not args.no_velocity, progress=True, **init)
     dt = time.perf_counter() - t0
     write_result(
         args.out, res.pose[0].cpu(), res.keypoints[0].cpu(), res.loglik[0].cpu(), res.iterations[0].cpu(),
@@ -251,7 +255,11 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", choices=["pose", "keypoints"], default="pose", help="start from the true pose/keypoints")
     p.add_argument("--device", default="cpu", help="cpu or cuda; under torchrun with CUDA: cuda:LOCAL_RANK")
     p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
-    p.add_argument("--velocity", action="store_true", help="start frames from a constant-velocity prediction")
+    p.add_argument(
+        "--no-velocity",
+        action="store_true",
+        help="start each frame from the previous pose, not a constant-velocity one",
+    )
     p.add_argument("--dtype", choices=["float64", "float32"], default="float64",
                    help="float64 (default) makes results independent of batching; float32 is faster")  # fmt: skip
     p.add_argument("--batch-size", type=int, default=32, help="sequences tracked together (0: all)")
@@ -268,7 +276,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         raise CliError(f"--batch-size must be >= 0, got {args.batch_size}")
     cfg = EvalConfig(
         inputs=list(args.inputs), out=args.out, method=args.method, outliers=not args.no_outliers, init=args.init,
-        velocity=args.velocity, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
+        velocity=not args.no_velocity, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
         voxel_size=args.voxel_size, hand=args.hand, side=args.side, plots=not args.no_plots,
     )  # fmt: skip
     report = evaluate(cfg)

@@ -66,7 +66,10 @@ def run_demo(config: DemoConfig) -> dict:
         for method in config.methods:
             steps.set_postfix_str(f"{variant}, {method}")
             t0 = time.perf_counter()
-            res = track(model, p[None], m[None], init_pose=gt[:1], config=ECMConfig(method=method))
+            # the paper's method with the paper's warm start (previous estimate); ours with the default prediction
+            res = track(
+                model, p[None], m[None], init_pose=gt[:1], config=ECMConfig(method=method), velocity=method == "exact"
+            )
             sec = time.perf_counter() - t0
             s = summarize(res.keypoints[0], model.keypoints(gt), res.pose[0], gt)
             tracks[(variant, method)] = res

@@ -56,7 +56,7 @@ class ECMConfig:
     method: str = "exact"
     max_iters: int = 30
     tol: float = 1e-2
-    step_tol: float = 2e-3
+    step_tol: float = 3e-3
     m_iters: int = 3
     outliers: bool = True
     outlier_weight: float = 0.05

@@ -65,7 +65,7 @@ class EvalConfig:
         out: the report folder.
         method, outliers: the ECM M-step (``"exact"`` / ``"paper"``) and the uniform outlier component.
         init: start frame 0 from the ground-truth ``"pose"`` or from the ground-truth ``"keypoints"`` (fitted).
-        velocity: start each frame from a constant-velocity prediction.
+        velocity: start each frame from a constant-velocity prediction (else from the previous pose).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``; under torchrun with CUDA each rank uses ``cuda:LOCAL_RANK``.
         dtype: ``"float64"`` (results independent of batching) or ``"float32"``.
         batch_size: sequences per :func:`track` call (0: all of a process's sequences in one call).
@@ -80,7 +80,7 @@ class EvalConfig:
     method: str = "exact"
     outliers: bool = True
     init: str = "pose"
-    velocity: bool = False
+    velocity: bool = True
     device: str = "cpu"
     dtype: str = "float64"
     batch_size: int = 32

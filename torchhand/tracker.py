@@ -49,7 +49,7 @@ def track(
     init_pose: torch.Tensor | None = None,
     init_keypoints: torch.Tensor | None = None,
     config: ECMConfig | None = None,
-    velocity: bool = False,
+    velocity: bool = True,
     progress: bool = False,
 ) -> TrackResult:
     """Track S sequences of T voxel frames together.
@@ -59,8 +59,9 @@ def track(
             lengths are padded with empty frames (mask all False), which keep the previous pose and are flagged.
         init_pose: ``(S, 27)`` pose of frame 0's start; or init_keypoints: ``(S, 21, 3)``, fitted by
             :meth:`HandModel.fit_keypoints`.
-        config: the ECM settings. velocity: start each frame from a constant-velocity prediction instead of
-            the previous pose. progress: show a progress bar over frames.
+        config: the ECM settings. velocity: start each frame from a constant-velocity prediction of the two
+            previous poses (``False``: from the previous pose, the paper's warm start). progress: show a progress
+            bar over frames.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits.
