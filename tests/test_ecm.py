@@ -142,7 +142,9 @@ def test_wave_end_to_end(method):
     model = HandModel()
     gt = motions.wave(model, 50)
     pts, mask, _ = _frames(model, gt, 0.003)
-    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=ECMConfig(method=method))
+    # each method with its protocol: the paper's warm start (previous estimate) for the paper's M-step
+    cfg = ECMConfig(method=method)
+    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=cfg, velocity=method == "exact")
     err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert err.mean() < (0.002 if method == "exact" else 0.003)
     assert err.max() < 0.005
