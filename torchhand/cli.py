@@ -163,24 +163,16 @@ def _run_carve(args: argparse.Namespace) -> int:
     import dataclasses
 
     from .io import read_sequence, write_sequence
+    from .simulate import carve_sequence
 
     seq = read_sequence(args.sequence)
     if seq.silhouettes is None:
         raise CliError(f"{args.sequence} has no /silhouettes to carve")
-    points, mask = _carve_sequence(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
+    points, mask = carve_sequence(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
     out = dataclasses.replace(seq, points=points, mask=mask, voxel_size=args.voxel_size, labels=None)
     write_sequence(args.out, out)
     print(f"wrote {args.out}: {out.num_frames} frames, {mask.sum(1).float().mean():.0f} mean voxels per frame")
     return 0
-
-
-def _carve_sequence(seq, voxel_size, min_cameras, dilate, device):
-    from .cameras import Cameras
-    from .simulate import visual_hull
-
-    cams = Cameras(seq.cameras_K, seq.cameras_T_cam_world, tuple(int(v) for v in seq.image_size)).to(device=device)
-    points, mask, _ = visual_hull(seq.silhouettes.to(device), cams, voxel_size, min_cameras, dilate)
-    return points.float().cpu(), mask.cpu()
 
 
 # ---------------------------------------------------------------------------------------------- track
@@ -209,6 +201,7 @@ def _run_track(args: argparse.Namespace) -> int:
     from .ecm import ECMConfig
     from .io import read_sequence, write_result
     from .model import HandModel
+    from .simulate import carve_sequence
     from .tracker import track
 
     model = HandModel.load(args.hand, side=args.side).to(args.device)
@@ -219,7 +212,7 @@ def _run_track(args: argparse.Namespace) -> int:
         raise CliError(f"{args.sequence} has no /keypoints for --init keypoints")
     points, mask = seq.points, seq.mask
     if points is None:
-        points, mask = _carve_sequence(seq, args.voxel_size, None, 1, args.device)
+        points, mask = carve_sequence(seq, args.voxel_size, None, 1, args.device)
     dev = torch.device(args.device)
     pts = points.to(dev, model.dtype)[None]
     msk = mask.to(dev)[None]

@@ -149,14 +149,11 @@ class _Skip(Exception):
 
 
 def _carve(seq, voxel_size: float, device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    from .cameras import Cameras
-    from .simulate import visual_hull
+    from .simulate import carve_sequence
 
     if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
         raise _Skip("no /points and no silhouettes to carve")
-    cams = Cameras(seq.cameras_K, seq.cameras_T_cam_world, tuple(int(v) for v in seq.image_size)).to(device=device)
-    points, mask, _ = visual_hull(seq.silhouettes.to(device), cams, voxel_size, None, 1)
-    return points.cpu(), mask.cpu()
+    return carve_sequence(seq, voxel_size, None, 1, device)
 
 
 def _load(index: int, path: str | os.PathLike, config: EvalConfig) -> _Item:

@@ -13,12 +13,20 @@ from tqdm.auto import tqdm
 
 from . import render, voxels
 from .cameras import Cameras, check_visibility, default_rig
-from .errors import TorchhandError
+from .errors import ObservationError, TorchhandError
 from .io import Sequence
 from .model import HandModel
 from .sfs import Grid, carve, occupancy_to_points
 
-__all__ = ["SimulationConfig", "solids", "simulate_voxels", "render_sequence", "visual_hull", "simulate_sequence"]
+__all__ = [
+    "SimulationConfig",
+    "solids",
+    "simulate_voxels",
+    "render_sequence",
+    "visual_hull",
+    "carve_sequence",
+    "simulate_sequence",
+]
 
 
 @dataclass
@@ -157,6 +165,18 @@ def visual_hull(
     points = torch.cat([torch.nn.functional.pad(p, (0, 0, 0, N - p.shape[1])) for p in pts])
     mask = torch.cat([torch.nn.functional.pad(m, (0, N - m.shape[1])) for m in masks])
     return points.to(silhouettes.device), mask, grid
+
+
+def carve_sequence(
+    seq: Sequence, voxel_size: float = 0.003, min_cameras: int | None = None, dilate: int = 1, device="cpu"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Visual-hull voxels ``points (T, N, 3)`` float32 and ``mask (T, N)`` (on the CPU) of a sequence's
+    silhouettes and cameras (see :func:`visual_hull`)."""
+    if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
+        raise ObservationError("the sequence has no silhouettes to carve")
+    cams = Cameras(seq.cameras_K, seq.cameras_T_cam_world, tuple(int(v) for v in seq.image_size)).to(device=device)
+    points, mask, _ = visual_hull(seq.silhouettes.to(device), cams, voxel_size, min_cameras, dilate)
+    return points.float().cpu(), mask.cpu()
 
 
 def simulate_sequence(
