@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ShapeError, check_same_device, check_tensor
+from .errors import ShapeError, check_mask, check_same_device, check_tensor
 from .mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
 from .model import HandModel, retract_pose
 from .mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
@@ -128,7 +128,7 @@ def ecm(
     """
     config = config or ECMConfig()
     check_tensor(points, "B N 3", "points")
-    check_shape_mask(mask, points)
+    check_mask(mask, points)
     check_tensor(init, "B 27", "init")
     check_same_device(points, mask, init, model.lower, names=("points", "mask", "init", "model"))
     B = points.shape[0]
@@ -305,9 +305,3 @@ def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
         if bool(done.all()):
             break
     return pose, log_weights, loglik, iters, converged
-
-
-def check_shape_mask(mask: torch.Tensor, points: torch.Tensor) -> None:
-    if not isinstance(mask, torch.Tensor) or mask.shape != points.shape[:2]:
-        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
-        raise ShapeError(f"mask: expected shape {tuple(points.shape[:2])} matching points, got {got}")

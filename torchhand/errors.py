@@ -22,6 +22,7 @@ __all__ = [
     "check_finite",
     "check_float",
     "check_same_device",
+    "check_mask",
 ]
 
 
@@ -110,6 +111,13 @@ def check_same_device(*tensors: torch.Tensor, names: tuple[str, ...] | None = No
         labels = names or tuple(f"arg{i}" for i in range(len(tensors)))
         listing = ", ".join(f"{n} on {d}" for n, d in zip(labels, devices))
         raise DeviceError(f"expected all tensors on one device, got {listing}")
+
+
+def check_mask(mask: torch.Tensor, points: torch.Tensor, name: str = "mask") -> None:
+    """Raise :class:`ShapeError` unless ``mask`` is a tensor shaped like ``points`` without its last dimension."""
+    if not isinstance(mask, torch.Tensor) or mask.shape != points.shape[:-1]:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ShapeError(f"{name}: expected shape {tuple(points.shape[:-1])} matching points, got {got}")
 
 
 def check_tensor(x: torch.Tensor, spec: str, name: str = "tensor", finite: bool = True) -> dict[str, int]:

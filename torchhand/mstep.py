@@ -40,6 +40,9 @@ _PERMS = torch.tensor(list(itertools.permutations(range(3))))
 _SIGNS = torch.tensor(list(itertools.product([1.0, -1.0], repeat=3)))
 # the 48 patterns applied to the identity: which of them are proper
 _PATTERN_DET = (torch.eye(3)[:, _PERMS].movedim(-2, -3)[:, None] * _SIGNS[:, None, :]).reshape(48, 3, 3)
+_PROPER = torch.linalg.det(_PATTERN_DET) > 0
+#: (24, 3): the eigenvector order each proper candidate uses (column a of a candidate is +-A[:, perm[a]])
+CANDIDATE_PERMUTATIONS = _PERMS[:, None, :].expand(6, 8, 3).reshape(48, 3)[_PROPER]
 
 
 def segment_shape(model: HandModel) -> tuple[torch.Tensor, torch.Tensor]:
@@ -85,9 +88,7 @@ def rotation_candidates(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     cols = cols.movedim(-2, -3)  # (..., 6, 3, 3)
     cand = cols[..., :, None, :, :] * S[:, None, :]  # (..., 6, 8, 3, 3)
     cand = cand.reshape(*A.shape[:-2], 48, 3, 3)
-    perm = P[:, None, :].expand(6, 8, 3).reshape(48, 3)
-    keep = torch.linalg.det(_PATTERN_DET).to(A.device) > 0
-    return cand[..., keep, :, :], perm[keep]
+    return cand[..., _PROPER.to(A.device), :, :], CANDIDATE_PERMUTATIONS.to(A.device)
 
 
 def _allowed_permutations(shape_eigenvalues: torch.Tensor, perm: torch.Tensor, tie_ratio: float) -> torch.Tensor:
@@ -228,7 +229,7 @@ def paper_m_step(
     cov = stats.scatter / counts.clamp(min=1e-9)[..., None, None]
     _, A, _ = clamp_eigenvalues(cov, lam)
     st0 = model._state(pose, False)
-    allowed = _allowed_permutations(lam, rotation_candidates(A[:1, :1])[1], tie_ratio)
+    allowed = _allowed_permutations(lam, CANDIDATE_PERMUTATIONS, tie_ratio)
     R_target = extract_rotations(A, U, st0.T_world_segment[..., :3, :3], allowed)
     m_target = stats.means
     w = (counts / (counts + count_half)).sqrt()  # (B, K)

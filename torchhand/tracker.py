@@ -10,7 +10,7 @@ from tqdm.auto import tqdm
 
 from . import so3
 from .ecm import ECMConfig, ecm, estimate_voxel_size
-from .errors import ShapeError, check_same_device, check_tensor
+from .errors import ShapeError, check_mask, check_same_device, check_tensor
 from .model import HandModel
 
 __all__ = ["TrackResult", "track", "predict_constant_velocity"]
@@ -67,9 +67,7 @@ def track(
         A :class:`TrackResult`. Every pose lies within the joint limits.
     """
     check_tensor(points, "S T N 3", "points")
-    if not isinstance(mask, torch.Tensor) or mask.shape != points.shape[:3]:
-        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
-        raise ShapeError(f"mask: expected shape {tuple(points.shape[:3])} matching points, got {got}")
+    check_mask(mask, points)
     check_same_device(points, mask, model.lower, names=("points", "mask", "model"))
     S, T = points.shape[:2]
     if (init_pose is None) == (init_keypoints is None):
