@@ -17,14 +17,14 @@ import time
 import torch
 from tqdm.auto import tqdm
 
-from torchhand import motions
-from torchhand.benchmark import print_table, write_json
-from torchhand.cameras import default_rig
-from torchhand.ecm import WIDE_BASIN, ECMConfig, ecm
-from torchhand.model import HandModel
-from torchhand.sfs import points_to_occupancy
-from torchhand.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
-from torchhand.tracker import track
+from torchhand.bench.timing import print_table, write_json
+from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ecm
+from torchhand.estimate.tracker import track
+from torchhand.hand import motions
+from torchhand.hand.model import HandModel
+from torchhand.observe.cameras import default_rig
+from torchhand.observe.sfs import points_to_occupancy
+from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
 
 PAPER_SECONDS_PER_FRAME = 6.46
 METHODS = ("exact", "paper")

@@ -11,8 +11,8 @@ import argparse
 
 import torch
 
-from torchhand.benchmark import print_table, time_fn, write_json
-from torchhand.model import HandModel
+from torchhand.bench.timing import print_table, time_fn, write_json
+from torchhand.hand.model import HandModel
 
 
 def main() -> None:

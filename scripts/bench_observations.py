@@ -8,8 +8,8 @@ calibration time (one fixed elementwise op, before and after) that exposes a mac
 
 Workloads:
 - render: 8 cameras x 256 x 256 silhouettes per frame of 19 cylinders in a hand-sized layout (4 palm, 5 x 3
-  finger segments, randomly jittered per frame), :func:`torchhand.render.render_silhouettes`.
-- carve: a 64^3 grid (0.25 m cube) from those 8 silhouettes, :func:`torchhand.sfs.carve` with the grid's
+  finger segments, randomly jittered per frame), :func:`torchhand.observe.render.render_silhouettes`.
+- carve: a 64^3 grid (0.25 m cube) from those 8 silhouettes, :func:`torchhand.observe.sfs.carve` with the grid's
   projection cached (the steady state of a fixed rig and grid); ``project_grid`` (once per rig and grid) is
   timed separately.
 
@@ -31,9 +31,9 @@ import kornia
 import torch
 
 import torchhand
-from torchhand.cameras import default_rig
-from torchhand.render import render_silhouettes
-from torchhand.sfs import Grid, carve, clear_projection_cache, project_grid
+from torchhand.observe.cameras import default_rig
+from torchhand.observe.render import render_silhouettes
+from torchhand.observe.sfs import Grid, carve, clear_projection_cache, project_grid
 
 
 def hand_layout(batch: int, seed: int = 0, dtype: torch.dtype = torch.float32):

@@ -10,8 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from torchhand.io_utils import atomic_write_text
-from torchhand.shape import HandShape
+from torchhand.atomic import atomic_write_text
+from torchhand.hand.shape import HandShape
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 

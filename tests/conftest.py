@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from torchhand.model import HandModel
+from torchhand.hand.model import HandModel
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

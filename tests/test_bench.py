@@ -3,10 +3,10 @@ import json
 import pytest
 import torch
 
-from torchhand.bench import BenchConfig, ChamferFit, benchmark_frames
+from torchhand.bench.suite import BenchConfig, ChamferFit, benchmark_frames
 from torchhand.cli import main
 from torchhand.errors import TorchhandError
-from torchhand.model import HandModel
+from torchhand.hand.model import HandModel
 
 from .conftest import random_poses
 

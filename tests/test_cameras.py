@@ -4,7 +4,6 @@ import math
 import pytest
 import torch
 
-from torchhand.cameras import Cameras, check_visibility, default_rig, look_at
 from torchhand.errors import (
     DTypeError,
     FileFormatError,
@@ -13,6 +12,7 @@ from torchhand.errors import (
     ShapeError,
     TorchhandError,
 )
+from torchhand.observe.cameras import Cameras, check_visibility, default_rig, look_at
 
 
 def _rotation(axis_angle: torch.Tensor) -> torch.Tensor:

@@ -1,11 +1,12 @@
 import pytest
 import torch
 
-from torchhand import motions, voxels
-from torchhand.ecm import ECMConfig, ecm
 from torchhand.errors import ShapeError
-from torchhand.model import HandModel
-from torchhand.tracker import track
+from torchhand.estimate.ecm import ECMConfig, ecm
+from torchhand.estimate.tracker import track
+from torchhand.hand import motions
+from torchhand.hand.model import HandModel
+from torchhand.observe import voxels
 
 from .conftest import random_poses
 

@@ -1,4 +1,4 @@
-"""Tests of torchhand.io: exact round trips, validation of bad files, atomic writes, the frame Dataset."""
+"""Tests of torchhand.data.io: exact round trips, validation of bad files, atomic writes, the frame Dataset."""
 
 from __future__ import annotations
 
@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-import torchhand.io as thio
-from torchhand.errors import FileFormatError, ShapeError
-from torchhand.io import (
+import torchhand.data.io as thio
+from torchhand.data.io import (
     Sequence,
     SequenceDataset,
     collate_padded,
@@ -22,6 +21,7 @@ from torchhand.io import (
     write_result,
     write_sequence,
 )
+from torchhand.errors import FileFormatError, ShapeError
 
 PARAM_NAMES = [f"theta_{i}" for i in range(24)] + ["c_x", "c_y", "c_z"]
 FIELDS = (

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchhand.errors import ShapeError, TorchhandError
-from torchhand.metrics import (
+from torchhand.eval.metrics import (
     DEFAULT_THRESHOLDS,
     failure_rate,
     joint_angle_errors,
@@ -15,7 +15,7 @@ from torchhand.metrics import (
     summarize,
     worst_keypoint_curve,
 )
-from torchhand.shape import JOINT_NAMES, KEYPOINT_NAMES
+from torchhand.layout import JOINT_NAMES, KEYPOINT_NAMES
 
 
 def _keypoints(*shape, seed=0, scale=0.01):

@@ -2,7 +2,7 @@ import math
 
 import torch
 
-from torchhand.mixture import (
+from torchhand.estimate.mixture import (
     e_step,
     log_gaussians,
     outlier_log_density,

@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from torchhand.errors import DeviceError, DTypeError, ModelError, NonFiniteError, ShapeError, TorchhandError
-from torchhand.model import HandModel, retract_pose
-from torchhand.shape import HandShape
+from torchhand.hand.model import HandModel, retract_pose
+from torchhand.hand.shape import HandShape
 
 from .conftest import random_poses
 
@@ -51,7 +51,7 @@ def test_jacobians_match_autograd(model64):
     for i in range(3):
 
         def f(d, i=i):
-            st = model64._state(retract_pose(p[i : i + 1], d[None]), False, analytical_grad=False)
+            st = model64.state(retract_pose(p[i : i + 1], d[None]), analytical_grad=False)
             return torch.cat([st.keypoints.reshape(-1), st.means.reshape(-1), st.T_world_segment.reshape(-1)])
 
         J = torch.autograd.functional.jacobian(f, torch.zeros(27, dtype=torch.float64))
@@ -114,7 +114,7 @@ def test_fit_keypoints_batched_equals_singles(model64):
 def test_fit_keypoints_respects_limits(model64):
     p = model64.rest_pose(2)
     p[:, 6:] = model64.upper[6:] + 0.3  # out of range targets
-    k = model64._state(p, False).keypoints  # bypass clamping on purpose
+    k = model64.state(p).keypoints  # bypass clamping on purpose
     fit = model64.fit_keypoints(k)
     assert ((fit[:, 6:] >= model64.lower[6:] - 1e-12) & (fit[:, 6:] <= model64.upper[6:] + 1e-12)).all()
 

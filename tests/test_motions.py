@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchhand import DTypeError, HandModel, NonFiniteError, ShapeError, TorchhandError, so3
-from torchhand.motions import (
+from torchhand.hand.motions import (
     ABDUCTION_JOINTS,
     DIGIT_JOINTS,
     FLEXION_JOINTS,
@@ -17,7 +17,7 @@ from torchhand.motions import (
     wave,
     wave_moving_digit,
 )
-from torchhand.shape import DIGITS, JOINT_NAMES
+from torchhand.layout import DIGITS, JOINT_NAMES
 
 TIPS = (4, 8, 12, 16, 20)  # thumb, index, middle, ring, little tips in keypoint order
 

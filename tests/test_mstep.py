@@ -1,8 +1,7 @@
 import torch
 
-from torchhand.mixture import Statistics
-from torchhand.model import retract_pose
-from torchhand.mstep import (
+from torchhand.estimate.mixture import Statistics
+from torchhand.estimate.mstep import (
     _allowed_permutations,
     clamp_eigenvalues,
     exact_m_step,
@@ -10,6 +9,7 @@ from torchhand.mstep import (
     rotation_candidates,
     segment_shape,
 )
+from torchhand.hand.model import retract_pose
 from torchhand.so3 import exp
 
 from .conftest import random_poses
@@ -74,7 +74,7 @@ def _stats_from_points(points, resp):
 def test_exact_m_step_gradient_matches_autograd(model64):
     """J^T r of the sum-of-squares form equals the autograd gradient of the expected complete-data
     negative log-likelihood 0.5 sum_nk r_nk (x_n - mu_k)^T P_k (x_n - mu_k)."""
-    import torchhand.mstep as ms
+    import torchhand.estimate.mstep as ms
 
     p = random_poses(model64, 2, seed=9)
     g = torch.Generator().manual_seed(4)
@@ -99,7 +99,7 @@ def test_exact_m_step_gradient_matches_autograd(model64):
 
     def nll(delta):
         x = retract_pose(p, delta)
-        st = model64._state(x, False, analytical_grad=False)
+        st = model64.state(x, analytical_grad=False)
         R = st.T_world_segment[..., :3, :3]
         P = R @ U @ torch.diag_embed(1 / lam) @ U.transpose(-1, -2) @ R.transpose(-1, -2)
         d = points[:, :, None] - st.means[:, None]  # (B, N, K, 3)

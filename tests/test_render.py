@@ -4,9 +4,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from torchhand.cameras import Cameras, default_rig
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
-from torchhand.render import (
+from torchhand.observe.cameras import Cameras, default_rig
+from torchhand.observe.render import (
     dilate,
     drop_camera,
     erode,

@@ -3,10 +3,10 @@ import math
 import pytest
 import torch
 
-from torchhand.cameras import Cameras, default_rig, look_at
 from torchhand.errors import DTypeError, ObservationError, ShapeError, TorchhandError
-from torchhand.render import drop_camera, render_silhouettes
-from torchhand.sfs import (
+from torchhand.observe.cameras import Cameras, default_rig, look_at
+from torchhand.observe.render import drop_camera, render_silhouettes
+from torchhand.observe.sfs import (
     Grid,
     carve,
     clear_projection_cache,

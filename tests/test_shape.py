@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError
-from torchhand.model import HandModel
-from torchhand.shape import HandShape
+from torchhand.hand.model import HandModel
+from torchhand.hand.shape import HandShape
 
 ROOT = Path(__file__).resolve().parent.parent
 

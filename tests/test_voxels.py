@@ -1,4 +1,4 @@
-"""Tests of torchhand.voxels: filling against geometry and a naive grid scan, noise functions, moments.
+"""Tests of torchhand.observe.voxels: filling against geometry and a naive grid scan, noise functions, moments.
 
 Tolerances (cylinder of radius r, length L, surface A = 2 pi r L + 2 pi r^2, volume V, voxel size h):
 
@@ -25,7 +25,7 @@ import pytest
 import torch
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
-from torchhand.voxels import (
+from torchhand.observe.voxels import (
     add_outliers,
     cylinder_moments,
     drop_voxels,

@@ -1,9 +1,16 @@
-"""torchhand: batched hand pose estimation from voxel data by Expectation-Constrained-Maximization."""
+"""torchhand: batched hand pose estimation from voxel data by Expectation-Constrained-Maximization.
 
-__version__ = "0.1.0"
+The public names below are imported lazily (on first use), so ``import torchhand`` costs little more than
+``import torch``. The subpackages follow the data flow: :mod:`torchhand.hand` (the model),
+:mod:`torchhand.observe` (cameras, silhouettes, voxels), :mod:`torchhand.estimate` (E-step, M-steps, ECM,
+tracking), :mod:`torchhand.data` (files), :mod:`torchhand.eval` (metrics, evaluation), :mod:`torchhand.bench`.
+"""
 
-from .ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
-from .errors import (
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from torchhand.errors import (
     DeviceError,
     DTypeError,
     FileFormatError,
@@ -13,10 +20,31 @@ from .errors import (
     ShapeError,
     TorchhandError,
 )
-from .model import PARAM_NAMES, HandModel
-from .shape import JOINT_NAMES, KEYPOINT_NAMES, SEGMENT_NAMES, HandShape
-from .solver import SolverInfo, gauss_newton
-from .tracker import TrackResult, track
+from torchhand.layout import JOINT_NAMES, KEYPOINT_NAMES, PARAM_NAMES, SEGMENT_NAMES
+from torchhand.lazy import lazy_exports
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "HandModel": "torchhand.hand.model",
+    "HandShape": "torchhand.hand.shape",
+    "ECMConfig": "torchhand.estimate.ecm",
+    "ECMInfo": "torchhand.estimate.ecm",
+    "WIDE_BASIN": "torchhand.estimate.ecm",
+    "ecm": "torchhand.estimate.ecm",
+    "track": "torchhand.estimate.tracker",
+    "TrackResult": "torchhand.estimate.tracker",
+    "SolverInfo": "torchhand.solver",
+    "gauss_newton": "torchhand.solver",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
+
+if TYPE_CHECKING:
+    from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+    from torchhand.estimate.tracker import TrackResult, track
+    from torchhand.hand.model import HandModel
+    from torchhand.hand.shape import HandShape
+    from torchhand.solver import SolverInfo, gauss_newton
 
 __all__ = [
     "__version__",

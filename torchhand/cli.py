@@ -9,8 +9,8 @@ import argparse
 import json
 import sys
 
-from . import __version__
-from .errors import TorchhandError
+from torchhand import __version__
+from torchhand.errors import TorchhandError
 
 __all__ = ["main", "build_parser"]
 
@@ -32,8 +32,8 @@ def _run_model(args: argparse.Namespace) -> int:
 
     import torch
 
-    from .io_utils import atomic_write_text
-    from .model import HandModel
+    from torchhand.atomic import atomic_write_text
+    from torchhand.hand.model import HandModel
 
     model = HandModel.load(args.hand, side=args.side)
     lower, upper = model.lower.tolist(), model.upper.tolist()
@@ -104,7 +104,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
 
 
 def _load_poses(args, model):
-    from . import motions
+    from torchhand.hand import motions
 
     if args.poses:
         import numpy as np
@@ -124,9 +124,9 @@ def _load_poses(args, model):
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
-    from .io import write_sequence
-    from .model import HandModel
-    from .simulate import SimulationConfig, simulate_sequence
+    from torchhand.data.io import write_sequence
+    from torchhand.hand.model import HandModel
+    from torchhand.observe.simulate import SimulationConfig, simulate_sequence
 
     model = HandModel.load(args.hand, side=args.side).to(args.device)
     poses = _load_poses(args, model)
@@ -138,7 +138,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     cameras = None
     if args.rig:
-        from .cameras import Cameras
+        from torchhand.observe.cameras import Cameras
 
         cameras = Cameras.load(args.rig)
     seq = simulate_sequence(model, poses, cfg, cameras=cameras)
@@ -162,8 +162,8 @@ def _add_carve(p: argparse.ArgumentParser) -> None:
 def _run_carve(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from .io import read_sequence, write_sequence
-    from .simulate import carve_sequence
+    from torchhand.data.io import read_sequence, write_sequence
+    from torchhand.observe.simulate import carve_sequence
 
     seq = read_sequence(args.sequence)
     if seq.silhouettes is None:
@@ -198,11 +198,11 @@ def _run_track(args: argparse.Namespace) -> int:
 
     import torch
 
-    from .ecm import ECMConfig
-    from .io import read_sequence, write_result
-    from .model import HandModel
-    from .simulate import carve_sequence
-    from .tracker import track
+    from torchhand.data.io import read_sequence, write_result
+    from torchhand.estimate.ecm import ECMConfig
+    from torchhand.estimate.tracker import track
+    from torchhand.hand.model import HandModel
+    from torchhand.observe.simulate import carve_sequence
 
     model = HandModel.load(args.hand, side=args.side).to(args.device)
     seq = read_sequence(args.sequence)
@@ -263,7 +263,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
 
 
 def _run_eval(args: argparse.Namespace) -> int:
-    from .evaluate import EvalConfig, evaluate
+    from torchhand.eval.evaluate import EvalConfig, evaluate
 
     if args.batch_size < 0:
         raise CliError(f"--batch-size must be >= 0, got {args.batch_size}")
@@ -296,7 +296,7 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
 
 
 def _run_demo(args: argparse.Namespace) -> int:
-    from .demo import DemoConfig, run_demo
+    from torchhand.demo import DemoConfig, run_demo
 
     if not 5 <= args.frames <= 50:
         raise CliError(f"--frames must be between 5 and 50, got {args.frames}")
@@ -316,7 +316,7 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from .bench import BenchConfig, run
+    from torchhand.bench.suite import BenchConfig, run
 
     cfg = BenchConfig.for_device(args.device, quick=args.quick, threads=args.threads)
     run(cfg, json_path=args.json, out_dir=args.out)

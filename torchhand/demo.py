@@ -16,15 +16,15 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from . import motions
-from .benchmark import machine_info, print_table
-from .cameras import default_rig
-from .ecm import ECMConfig
-from .io_utils import atomic_write_text
-from .metrics import summarize
-from .model import HandModel
-from .simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
-from .tracker import track
+from torchhand.atomic import atomic_write_text
+from torchhand.bench.timing import machine_info, print_table
+from torchhand.estimate.ecm import ECMConfig
+from torchhand.estimate.tracker import track
+from torchhand.eval.metrics import summarize
+from torchhand.hand import motions
+from torchhand.hand.model import HandModel
+from torchhand.observe.cameras import default_rig
+from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -44,7 +44,7 @@ class DemoConfig:
 
 def run_demo(config: DemoConfig) -> dict:
     """Run the demo; returns the results dict also written to ``<out>/results.json``."""
-    from . import viz
+    from torchhand import viz
 
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)

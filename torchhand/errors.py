@@ -2,9 +2,17 @@
 
 Every check raises a subclass of :class:`TorchhandError` (itself a ``ValueError``) whose message says what was
 expected and what came, so a caller can catch one type and a user reads one clear line.
+
+Shape, dtype and device checks read only metadata and always run. Value checks (:func:`check_finite`: NaN and
+inf) read the data, which on a GPU waits for it (a host sync): they run by default and can be switched off for
+production loops with :func:`set_value_checks` or the :func:`value_checks` context manager. Hot loops inside
+the package call the public kernels with ``check=False`` instead, so they never sync on a check.
 """
 
 from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
 
 import torch
 
@@ -23,7 +31,34 @@ __all__ = [
     "check_float",
     "check_same_device",
     "check_mask",
+    "set_value_checks",
+    "value_checks",
+    "value_checks_enabled",
 ]
+
+_VALUE_CHECKS = [True]
+
+
+def value_checks_enabled() -> bool:
+    """Whether the value checks that read tensor data (and so sync with a GPU) are on."""
+    return _VALUE_CHECKS[0]
+
+
+def set_value_checks(enabled: bool) -> bool:
+    """Switch the value checks on or off for the whole process; returns the previous setting."""
+    previous = _VALUE_CHECKS[0]
+    _VALUE_CHECKS[0] = bool(enabled)
+    return previous
+
+
+@contextlib.contextmanager
+def value_checks(enabled: bool) -> Iterator[None]:
+    """Context manager: value checks on or off inside the block, the previous setting restored after it."""
+    previous = set_value_checks(enabled)
+    try:
+        yield
+    finally:
+        set_value_checks(previous)
 
 
 class TorchhandError(ValueError):
@@ -58,35 +93,50 @@ class ObservationError(TorchhandError):
     """Observations cannot be used: an empty hull, a camera that sees nothing of the grid, and the like."""
 
 
-def check_shape(x: torch.Tensor, spec: str, name: str = "tensor") -> dict[str, int]:
-    """Check ``x`` against a shape spec such as ``"... 21 3"`` or ``"B N 3"``.
+def check_shape(
+    x, spec: str | tuple, name: str = "tensor", error: type[TorchhandError] | None = None, sizes: dict | None = None
+) -> dict[str, int]:
+    """Check the shape of ``x`` against a spec such as ``"... 21 3"``, ``"B N 3"`` or ``("T", 21, 3)``.
 
-    Letters bind sizes (the same letter must have the same size everywhere it appears), numbers must match
-    exactly, and a leading ``...`` admits any number of leading dimensions. Returns the bound letters.
+    Letters bind sizes (the same letter must have the same size everywhere it appears, also across calls that
+    share ``sizes``), numbers must match exactly, and a leading ``...`` admits any number of leading dimensions.
+    ``x`` is a tensor, a numpy array or anything with ``.shape`` (an HDF5 dataset), or a shape tuple itself.
+    Returns the bound letters (``sizes`` updated in place when given).
 
     Raises:
-        ShapeError: naming the expected and the received shape.
+        ShapeError (or ``error``, e.g. :class:`FileFormatError` for a file's datasets): naming the expected and
+        the received shape, and which earlier size a letter disagrees with.
     """
-    if not isinstance(x, torch.Tensor):
-        raise ShapeError(f"{name}: expected a torch.Tensor of shape ({spec}), got {type(x).__name__}")
-    dims = spec.split()
+    error = error or ShapeError
+    dims = spec.split() if isinstance(spec, str) else [str(d) for d in spec]
+    text = " ".join(dims)
+    if isinstance(x, tuple):
+        shape = tuple(int(v) for v in x)
+    elif hasattr(x, "shape") and not isinstance(x, type):
+        shape = tuple(int(v) for v in x.shape)
+    else:
+        raise error(f"{name}: expected a torch.Tensor of shape ({text}), got {type(x).__name__}")
     ellipsis = bool(dims) and dims[0] == "..."
     if ellipsis:
         dims = dims[1:]
-    shape = tuple(x.shape)
+    bound: dict[str, int] = sizes if sizes is not None else {}
+    before = dict(bound)
     bad = len(shape) < len(dims) if ellipsis else len(shape) != len(dims)
-    bound: dict[str, int] = {}
+    detail = ""
     if not bad:
         tail = shape[len(shape) - len(dims) :] if dims else ()
         for d, s in zip(dims, tail):
             if d.isdigit():
                 bad = bad or int(d) != s
             elif d in bound:
-                bad = bad or bound[d] != s
+                if bound[d] != s:
+                    bad = True
+                    if d in before and not detail:
+                        detail = f" ({d} = {before[d]} elsewhere)"
             else:
                 bound[d] = s
     if bad:
-        raise ShapeError(f"{name}: expected shape ({spec}), got {shape}")
+        raise error(f"{name}: expected shape ({text}), got {shape}{detail}")
     return bound
 
 
@@ -97,7 +147,9 @@ def check_float(x: torch.Tensor, name: str = "tensor") -> None:
 
 
 def check_finite(x: torch.Tensor, name: str = "tensor") -> None:
-    """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf."""
+    """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf (a value check: see :func:`set_value_checks`)."""
+    if not _VALUE_CHECKS[0]:
+        return
     if not bool(torch.isfinite(x).all()):
         n_nan = int(torch.isnan(x).sum())
         n_inf = int(torch.isinf(x).sum())
@@ -122,6 +174,8 @@ def check_mask(mask: torch.Tensor, points: torch.Tensor, name: str = "mask") -> 
 
 def check_tensor(x: torch.Tensor, spec: str, name: str = "tensor", finite: bool = True) -> dict[str, int]:
     """Shape, floating dtype and (optionally) finiteness in one call; returns the bound sizes."""
+    if not isinstance(x, torch.Tensor):
+        raise ShapeError(f"{name}: expected a torch.Tensor of shape ({spec}), got {type(x).__name__}")
     bound = check_shape(x, spec, name)
     check_float(x, name)
     if finite:

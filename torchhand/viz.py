@@ -24,9 +24,9 @@ import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .errors import ShapeError, TorchhandError
-from .io_utils import atomic_path
-from .shape import JOINT_NAMES
+from torchhand.atomic import atomic_path
+from torchhand.errors import ShapeError, TorchhandError
+from torchhand.layout import JOINT_NAMES
 
 __all__ = [
     "MIDDLE_RING_JOINTS",

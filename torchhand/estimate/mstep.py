@@ -20,10 +20,10 @@ import itertools
 
 import torch
 
-from .mixture import Statistics
-from .model import HandModel, retract_pose
-from .so3 import skew
-from .solver import SolverInfo, gauss_newton
+from torchhand.estimate.mixture import Statistics
+from torchhand.hand.model import HandModel, retract_pose
+from torchhand.so3 import skew
+from torchhand.solver import SolverInfo, gauss_newton
 
 __all__ = [
     "ExactObjective",
@@ -47,15 +47,9 @@ CANDIDATE_PERMUTATIONS = _PERMS[:, None, :].expand(6, 8, 3).reshape(48, 3)[_PROP
 
 def segment_shape(model: HandModel) -> tuple[torch.Tensor, torch.Tensor]:
     """The fixed shape of each segment: variances ``(16, 3)`` ascending and local principal axes
-    ``U (16, 3, 3)`` (columns, a proper rotation), with ``Sigma_local = U diag(lambda) U^T``."""
-    key = (model.dtype, model.device)
-    cache = model.__dict__.setdefault("_segment_shape_cache", {})
-    if key not in cache:
-        lam, U = torch.linalg.eigh(model.segment_covariances_local.double().cpu())
-        U = U * torch.where(torch.linalg.det(U) < 0, -1.0, 1.0)[:, None, None] ** torch.tensor([0.0, 0.0, 1.0])
-        cache.clear()
-        cache[key] = (lam.to(model.device, model.dtype), U.to(model.device, model.dtype))
-    return cache[key]
+    ``U (16, 3, 3)`` (columns, a proper rotation), with ``Sigma_local = U diag(lambda) U^T``: the model's
+    buffers ``segment_variances`` and ``segment_axes_local``."""
+    return model.segment_variances, model.segment_axes_local
 
 
 def clamp_eigenvalues(cov: torch.Tensor, shape_eigenvalues: torch.Tensor):
@@ -201,7 +195,7 @@ def exact_m_step(
     objective = ExactObjective(model, stats, prior_pose, prior_weight, extra_variance)
 
     def residual(x):
-        return objective(x, model._state(x, "segments"))
+        return objective(x, model.state(x, "segments", check=False))
 
     return gauss_newton(residual, pose, retract_pose, model.lower, model.upper, max_iters=iters, rtol=0.0)
 
@@ -228,7 +222,7 @@ def paper_m_step(
     counts = stats.counts
     cov = stats.scatter / counts.clamp(min=1e-9)[..., None, None]
     _, A, _ = clamp_eigenvalues(cov, lam)
-    st0 = model._state(pose, False)
+    st0 = model.state(pose, check=False)
     allowed = _allowed_permutations(lam, CANDIDATE_PERMUTATIONS, tie_ratio)
     R_target = extract_rotations(A, U, st0.T_world_segment[..., :3, :3], allowed)
     m_target = stats.means
@@ -237,7 +231,7 @@ def paper_m_step(
     w_rot = w * lam[:, -1].sqrt() / position_scale  # (B, K)
 
     def residual(x):
-        st = model._state(x, "segments")
+        st = model.state(x, "segments", check=False)
         R = st.T_world_segment[..., :3, :3]
         r_pos = w_pos[..., None] * (st.means - m_target)
         J_pos = w_pos[..., None, None] * st.J_means

@@ -29,7 +29,6 @@ import torch.nn.functional as F
 from kornia.geometry.camera.perspective import project_points
 from kornia.geometry.conversions import normalize_pixel_coordinates
 
-from torchhand.cameras import Cameras
 from torchhand.errors import (
     DTypeError,
     ObservationError,
@@ -38,7 +37,8 @@ from torchhand.errors import (
     check_shape,
     check_tensor,
 )
-from torchhand.render import dilate as _dilate
+from torchhand.observe.cameras import Cameras
+from torchhand.observe.render import dilate as _dilate
 
 __all__ = [
     "Grid",

@@ -18,8 +18,8 @@ from typing import NamedTuple
 
 import torch
 
-from .errors import ShapeError, TorchhandError, check_tensor
-from .shape import JOINT_NAMES, KEYPOINT_NAMES
+from torchhand.errors import ShapeError, TorchhandError, check_tensor
+from torchhand.layout import JOINT_NAMES, KEYPOINT_NAMES
 
 __all__ = [
     "Curve",
@@ -76,7 +76,7 @@ def mean_keypoint_error(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
 def joint_angle_errors(pred_pose: torch.Tensor, true_pose: torch.Tensor) -> torch.Tensor:
     """Absolute joint-angle differences over the 21 joints: ``pred_pose, true_pose (..., 27)`` -> ``(..., 21)``.
 
-    Radians, in :data:`torchhand.shape.JOINT_NAMES` order (pose entries 6 to 26). Joint angles live within
+    Radians, in :data:`torchhand.hand.shape.JOINT_NAMES` order (pose entries 6 to 26). Joint angles live within
     their limits (less than a turn), so the plain difference is the angle between them; the palm is left out.
     """
     _pair(pred_pose, true_pose, "... 27", ("pred_pose", "true_pose"))

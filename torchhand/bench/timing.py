@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from .io_utils import atomic_write_text
+from torchhand.atomic import atomic_write_text
 
 __all__ = ["time_fn", "machine_info", "print_table", "write_json"]
 
@@ -47,7 +47,7 @@ def machine_info() -> dict[str, object]:
     import kornia
     import pytorch_kinematics
 
-    from . import __version__
+    from torchhand import __version__
 
     return {
         "torchhand": __version__,

@@ -20,27 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ModelError, ShapeError
-from .io_utils import atomic_write_text
+from torchhand.atomic import atomic_write_text
+from torchhand.errors import ModelError, ShapeError
+from torchhand.layout import DIGITS, PHALANGES
 
-__all__ = [
-    "DIGITS",
-    "SEGMENT_NAMES",
-    "KEYPOINT_NAMES",
-    "JOINT_NAMES",
-    "HandShape",
-]
-
-DIGITS = ("thumb", "index", "middle", "ring", "little")
-_PHALANGES = ("proximal", "middle", "distal")
-SEGMENT_NAMES = ("palm",) + tuple(f"{d}_{p}" for d in DIGITS for p in _PHALANGES)
-KEYPOINT_NAMES = ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
-    f"{d}_{j}" for d in DIGITS[1:] for j in ("mcp", "pip", "dip", "tip")
-)
-#: Frames of the URDF whose origins are the 21 keypoints, in keypoint order.
-KEYPOINT_FRAMES = ("wrist",) + tuple(f"{d}_{p}" for d in DIGITS for p in _PHALANGES + ("tip",))
-_THUMB_JOINTS = ("thumb_cmc_abd", "thumb_cmc_flex", "thumb_mcp_abd", "thumb_mcp_flex", "thumb_ip")
-JOINT_NAMES = _THUMB_JOINTS + tuple(f"{d}_{j}" for d in DIGITS[1:] for j in ("mcp_abd", "mcp_flex", "pip", "dip"))
+__all__ = ["HandShape", "joint_limits_deg", "rpy_to_matrix"]
 
 _DEG = math.pi / 180.0
 # Joint limits in degrees (see assets/README.md for the sources).
@@ -72,7 +56,7 @@ def _vec(v) -> Vec3:
     return tuple(float(x) for x in v)  # type: ignore[return-value]
 
 
-def _rpy_to_matrix(rpy) -> np.ndarray:
+def rpy_to_matrix(rpy) -> np.ndarray:
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
     Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -261,7 +245,7 @@ class HandShape:
         if radii is None:
             radii = [[r * sum(lengths[d]) / sum(default.lengths[d]) for r in default.radii[d]] for d in range(5)]
         # the thumb's zero-pose frame: rotate the default's so that its y axis points from CMC to MCP
-        R0 = _rpy_to_matrix(default.thumb_rpy)
+        R0 = rpy_to_matrix(default.thumb_rpy)
         d = q[2] - q[1]
         d /= np.linalg.norm(d)
         R_thumb = _rotation_between(R0[:, 1], d) @ R0
@@ -310,7 +294,7 @@ class _UrdfWriter:
         return " ".join(f"{v:.6g}" for v in self.M @ np.asarray(p, dtype=float) + 0.0)
 
     def _rpy(self, rpy) -> str:
-        R = self.M @ _rpy_to_matrix(rpy) @ self.M
+        R = self.M @ rpy_to_matrix(rpy) @ self.M
         return " ".join(f"{v:.9g}" for v in _matrix_to_rpy(R))
 
     def _axis(self, a) -> str:
@@ -365,7 +349,7 @@ class _UrdfWriter:
         x_axis, z_axis = (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)  # flexion turns y towards -z (palmar)
         for d, digit in enumerate(DIGITS):
             L, r = s.lengths[d], s.radii[d]
-            seg = [f"{digit}_{p}" for p in _PHALANGES]
+            seg = [f"{digit}_{p}" for p in PHALANGES]
             if digit == "thumb":
                 self.link("thumb_cmc")
                 self.joint("thumb_cmc_abd", "palm", "thumb_cmc", xyz=s.bases[0], rpy=s.thumb_rpy, axis=z_axis)

@@ -8,10 +8,10 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from . import so3
-from .ecm import ECMConfig, ecm, estimate_voxel_size
-from .errors import ShapeError, check_mask, check_same_device, check_tensor
-from .model import HandModel
+from torchhand import so3
+from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
+from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size
+from torchhand.hand.model import HandModel
 
 __all__ = ["TrackResult", "track", "predict_constant_velocity"]
 

@@ -1,6 +1,6 @@
 """Pose sequences for simulation and evaluation: the paper's finger wave, smooth random motion, named poses.
 
-Every function returns poses ``(T, 27)`` (``T`` frames, the layout of :data:`torchhand.model.PARAM_NAMES`) in
+Every function returns poses ``(T, 27)`` (``T`` frames, the layout of :data:`torchhand.hand.model.PARAM_NAMES`) in
 the model's dtype and on its device, with every joint angle inside the model's limits (``model.clamp``).
 Values are built on the CPU in float64 and moved once, so a sequence is the same on every device up to the
 rounding of the model's dtype.
@@ -12,9 +12,9 @@ rounding of the model's dtype.
 * :func:`named_pose` / :func:`static`: ``"open"``, ``"fist"``, ``"pinch"``, ``"point"``, once or repeated.
 * :func:`from_array`: a user-supplied ``(T, 27)`` array checked, converted and clamped into the limits.
 
-Joint index tables (indices into the 27-vector, ``6 +`` the index in :data:`torchhand.shape.JOINT_NAMES`):
+Joint index tables (indices into the 27-vector, ``6 +`` the index in :data:`torchhand.hand.shape.JOINT_NAMES`):
 :data:`DIGIT_JOINTS`, :data:`FLEXION_JOINTS` and :data:`ABDUCTION_JOINTS`, each keyed by digit name
-(:data:`torchhand.shape.DIGITS`: thumb, index, middle, ring, little). They are plain lists, to index tensors
+(:data:`torchhand.hand.shape.DIGITS`: thumb, index, middle, ring, little). They are plain lists, to index tensors
 with (``pose[:, FLEXION_JOINTS["index"]]``); treat them as read-only.
 """
 
@@ -26,9 +26,9 @@ import operator
 import numpy as np
 import torch
 
-from . import so3
-from .errors import DeviceError, DTypeError, ShapeError, TorchhandError, check_finite, check_tensor
-from .shape import DIGITS, JOINT_NAMES
+from torchhand import so3
+from torchhand.errors import DeviceError, DTypeError, ShapeError, TorchhandError, check_finite, check_tensor
+from torchhand.layout import DIGITS, JOINT_NAMES
 
 __all__ = [
     "DIGIT_JOINTS",
@@ -204,7 +204,7 @@ def wave(model, frames: int = 50, palm=None, amplitude: float = 0.8) -> torch.Te
     joints and the other digits stay at ``model.rest_pose()``.
 
     Args:
-        model: the :class:`~torchhand.model.HandModel` (its limits, dtype and device).
+        model: the :class:`~torchhand.hand.model.HandModel` (its limits, dtype and device).
         frames: ``T >= 5``; the paper's sequence has 50.
         palm: ``(6,)`` palm centre (metres) and axis-angle orientation, fixed over the sequence;
             default the origin, unrotated.
@@ -252,7 +252,7 @@ def random_motion(
     float64: the motion depends only on the seed (or the generator's state), never on the model's device.
 
     Args:
-        model: the :class:`~torchhand.model.HandModel` (its limits, dtype and device).
+        model: the :class:`~torchhand.hand.model.HandModel` (its limits, dtype and device).
         frames: ``T >= 1``.
         generator: a CPU ``torch.Generator`` to draw from; or
         seed: an integer seed for a fresh generator. With neither, torch's global generator is used.
@@ -310,7 +310,7 @@ def named_pose(model, name: str, palm=None) -> torch.Tensor:
     * ``"point"``: the index straight, the other fingers and the thumb as in the fist.
 
     Args:
-        model: the :class:`~torchhand.model.HandModel`.
+        model: the :class:`~torchhand.hand.model.HandModel`.
         name: the pose's name.
         palm: ``(6,)`` palm placement; default the origin, unrotated.
 

@@ -1,30 +1,53 @@
 """HandModel: the 16-segment articulated hand as an ``nn.Module`` holding its constants as buffers.
 
-Pose layout ``(..., 27)``: palm centre ``c`` (3, metres, world), palm orientation ``omega`` (3, axis-angle,
-world), then the 21 joint angles (radians) in URDF order (:data:`torchhand.shape.JOINT_NAMES`).
+Pose layout ``(..., 27)`` (:mod:`torchhand.layout`): palm centre ``c`` (3, metres, world), palm orientation
+``omega`` (3, axis-angle, world), then the 21 joint angles (radians) in URDF order
+(:data:`torchhand.layout.JOINT_NAMES`).
+
+``HandModel.forward(pose)`` (so ``model(pose)``) returns a :class:`HandState`, smplx-style; the convenience
+methods (:meth:`~HandModel.keypoints`, :meth:`~HandModel.gaussians`, ...) pick one field of it.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 from torch import nn
 
-from . import so3
-from .errors import DTypeError, ModelError, check_same_device, check_tensor
-from .kinematics import HandDescription, moving_joint_table, palm_transform, parse_urdf, point_jacobian
-from .shape import JOINT_NAMES, KEYPOINT_FRAMES, KEYPOINT_NAMES, SEGMENT_NAMES, HandShape
-from .solver import SolverInfo, gauss_newton
+from torchhand import so3
+from torchhand.errors import DTypeError, ModelError, TorchhandError, check_same_device, check_tensor
+from torchhand.hand.kinematics import moving_joint_table, palm_transform, point_jacobian
+from torchhand.hand.shape import HandShape
+from torchhand.hand.urdf import HandDescription, parse_urdf
+from torchhand.layout import (
+    JOINT_NAMES,
+    JOINTS,
+    KEYPOINT_FRAMES,
+    KEYPOINT_NAMES,
+    NUM_JOINTS,
+    NUM_KEYPOINTS,
+    NUM_PARAMS,
+    NUM_SEGMENTS,
+    PALM,
+    PALM_KEYPOINTS,
+    PALM_R,
+    PALM_T,
+    PARAM_NAMES,
+    SEGMENT_NAMES,
+)
+from torchhand.solver import SolverInfo, gauss_newton
 
-__all__ = ["HandModel", "HandState", "PARAM_NAMES", "retract_pose"]
+__all__ = ["HandModel", "HandState", "Jacobians", "PARAM_NAMES", "retract_pose"]
 
-PARAM_NAMES = ("palm_x", "palm_y", "palm_z", "palm_rx", "palm_ry", "palm_rz") + JOINT_NAMES
-#: Keypoints fixed in the palm (wrist, thumb CMC, the four MCPs): used to place the palm rigidly.
-PALM_KEYPOINTS = (0, 1, 5, 9, 13, 17)
+#: what :meth:`HandModel.state` differentiates: nothing, the keypoints, the segments (means and rotations,
+#: what the estimator needs) or all of them
+Jacobians = Literal["none", "keypoints", "segments", "all"]
+_JACOBIANS = ("none", "keypoints", "segments", "all")
 
 
 def retract_pose(pose: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -33,20 +56,20 @@ def retract_pose(pose: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     ``R <- R exp(delta[3:6])`` (a local increment), translation and joints add.
     """
     out = pose + delta
-    out = torch.cat([out[..., :3], so3.compose_local(pose[..., 3:6], delta[..., 3:6]), out[..., 6:]], -1)
-    return out
+    rotation = so3.compose_local(pose[..., PALM_R], delta[..., PALM_R])
+    return torch.cat([out[..., PALM_T], rotation, out[..., JOINTS]], -1)
 
 
 @dataclass
 class HandState:
-    """Everything forward kinematics gives for a batch of poses (``B`` flattened).
+    """Everything forward kinematics gives for poses ``(..., 27)``; every field keeps the poses' leading dims.
 
     Attributes:
-        T_world_segment: ``(B, 16, 4, 4)``. means: ``(B, 16, 3)``. covariances: ``(B, 16, 3, 3)`` (``None`` in
-        the estimator's ``"segments"`` mode).
-        keypoints: ``(B, 21, 3)``.
-        J_means: ``(B, 16, 3, 27)``, J_rotations: ``(B, 16, 3, 27)`` (world angular velocity per parameter),
-        J_keypoints: ``(B, 21, 3, 27)``; ``None`` unless asked for.
+        T_world_segment: ``(..., 16, 4, 4)``. means: ``(..., 16, 3)``. covariances: ``(..., 16, 3, 3)``
+        (``None`` with ``jacobians="segments"``: the estimator builds its precisions from the rotations).
+        keypoints: ``(..., 21, 3)``.
+        J_means: ``(..., 16, 3, 27)``, J_rotations: ``(..., 16, 3, 27)`` (world angular velocity per
+        parameter), J_keypoints: ``(..., 21, 3, 27)``; ``None`` unless asked for.
     """
 
     T_world_segment: torch.Tensor
@@ -56,6 +79,16 @@ class HandState:
     J_means: torch.Tensor | None = None
     J_rotations: torch.Tensor | None = None
     J_keypoints: torch.Tensor | None = None
+
+    def reshape(self, *lead: int) -> HandState:
+        """The same state with the leading (batch) dims reshaped to ``lead``."""
+        tails = {"T_world_segment": 3, "means": 2, "covariances": 3, "keypoints": 2}
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            n = tails.get(f.name, 3)
+            out[f.name] = None if v is None else v.reshape(*lead, *v.shape[v.dim() - n :])
+        return HandState(**out)
 
 
 class HandModel(nn.Module):
@@ -79,14 +112,20 @@ class HandModel(nn.Module):
         self.description: HandDescription = desc
         self.side = "left" if "_left_" in desc.name else side
         self.chain = chain.to(dtype=dtype)
-        self.chain._static_offsets = chain._static_offsets_f64.to(dtype)
-        idx = chain.frame_to_idx
-        self._seg_frames = [idx[n] for n in SEGMENT_NAMES]
-        self._kp_frames = [idx[n] for n in KEYPOINT_FRAMES]
-        self._joint_frames = [idx[n] for n in desc.joint_child]
+        # one gather of every frame we need: segments, keypoints, joint child frames
+        names = SEGMENT_NAMES + KEYPOINT_FRAMES + desc.joint_child
+        self._frames = [chain.frame_index(n) for n in names]
+        # floating-point constants are kept in float64 on the CPU and re-derived on every move (see _apply), so
+        # float32 -> float64 keeps no float32 rounding
+        self._constants: dict[str, torch.Tensor] = {}
 
-        def buf(name, value, dt=dtype):
-            self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=dt), persistent=False)
+        def buf(name, value, dt=None):
+            t = torch.as_tensor(np.asarray(value))
+            if dt is None:
+                t = t.to(torch.float64)
+                self._constants[name] = t
+                t = t.to(dtype)
+            self.register_buffer(name, t.to(dt) if dt is not None else t, persistent=False)
 
         vol, mean, cov = desc.segment_moments()
         buf("axes", desc.axes)
@@ -96,14 +135,15 @@ class HandModel(nn.Module):
         buf("segment_volumes", vol)
         buf("segment_means_local", mean)
         buf("segment_covariances_local", cov)
+        self.register_buffer("segment_variances", torch.empty(0, dtype=dtype), persistent=False)
+        self.register_buffer("segment_axes_local", torch.empty(0, dtype=dtype), persistent=False)
+        self._principal_axes()
         seg_moved = [[float(j in desc.moving_joints(s)) for j in JOINT_NAMES] for s in SEGMENT_NAMES]
         kp_moved = [[float(j in desc.moving_joints(f)) for j in JOINT_NAMES] for f in KEYPOINT_FRAMES]
         buf("segment_moved_by", seg_moved)
         buf("keypoint_moved_by", kp_moved)
         jidx, _ = moving_joint_table(np.array(seg_moved + kp_moved))
-        buf("_point_joints", jidx, torch.long)
-        # one gather of every frame we need: segments, keypoints, joint child frames
-        self._frames = self._seg_frames + self._kp_frames + self._joint_frames
+        buf("point_joints", jidx, torch.long)
         # solids, for simulators: cylinders only (start/end in the segment frame), boxes listed apart
         cyl = [p for p in desc.primitives if p.kind == "cylinder"]
         ends = []
@@ -150,10 +190,24 @@ class HandModel(nn.Module):
 
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
-        self.chain = self.chain.to(dtype=self.lower.dtype, device=self.lower.device)
-        # re-derive from the float64 copy so float32 -> float64 does not keep float32 rounding
-        self.chain._static_offsets = self.chain._static_offsets_f64.to(self.lower.device, self.lower.dtype)
+        device, dtype = self.lower.device, self.lower.dtype
+        for name, value in self._constants.items():
+            setattr(self, name, value.to(device, dtype))
+        self.chain = self.chain.to(dtype=dtype, device=device)
+        self._principal_axes()
         return self
+
+    def _principal_axes(self) -> None:
+        """The fixed shape of each segment: ``segment_variances (16, 3)`` ascending and the local principal axes
+        ``segment_axes_local (16, 3, 3)`` (columns, a proper rotation), ``Sigma_local = U diag(lambda) U^T``.
+
+        Decomposed in float64 from the covariances as the model's dtype holds them, then cast to that dtype.
+        """
+        cov = self.segment_covariances_local
+        variances, U = torch.linalg.eigh(cov.double().cpu())
+        U[:, :, 2] *= torch.linalg.det(U).sign()[:, None]
+        self.segment_variances = variances.to(cov.device, cov.dtype)
+        self.segment_axes_local = U.to(cov.device, cov.dtype)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -170,61 +224,83 @@ class HandModel(nn.Module):
     # ------------------------------------------------------------------ poses
     def rest_pose(self, *batch_shape: int) -> torch.Tensor:
         """The zero pose ``(*batch_shape, 27)``: palm at the origin, identity rotation, straight fingers."""
-        p = torch.zeros(*batch_shape, 27, dtype=self.dtype, device=self.device)
+        p = torch.zeros(*batch_shape, NUM_PARAMS, dtype=self.dtype, device=self.device)
         return self.clamp(p)
 
     def clamp(self, pose: torch.Tensor) -> torch.Tensor:
         """Joint angles clamped into their limits; the palm is left as it is."""
         return torch.maximum(torch.minimum(pose, self.upper), self.lower)
 
-    def _check_pose(self, pose: torch.Tensor) -> torch.Tensor:
+    def _check_pose(self, pose: torch.Tensor) -> None:
         check_tensor(pose, "... 27", "pose")
         check_same_device(pose, self.lower, names=("pose", "model"))
         if pose.dtype != self.dtype:
             raise DTypeError(f"pose: expected {self.dtype} like the model, got {pose.dtype} (use model.to(dtype))")
-        return pose.reshape(-1, 27)
 
     # ------------------------------------------------------------------ kinematics
-    def state(self, pose: torch.Tensor, jacobians: bool = False, analytical_grad: bool = True) -> HandState:
-        """Forward kinematics of poses ``(B, 27)`` (flat batch), with the Jacobians when asked: ``True`` for all,
-        ``"keypoints"`` for the keypoints' only, ``"segments"`` for the segment means' and rotations' only."""
-        pose = self._check_pose(pose)
-        return self._state(pose, jacobians, analytical_grad)
+    def forward(self, pose: torch.Tensor, jacobians: Jacobians = "none") -> HandState:
+        """Forward kinematics of poses ``(..., 27)``: the :class:`HandState` (see :meth:`state`)."""
+        return self.state(pose, jacobians)
 
-    def _state(self, pose: torch.Tensor, jacobians: bool | str, analytical_grad: bool = True) -> HandState:
-        T_chain = self.chain.forward_kinematics_tensor(pose[:, 6:], analytical_grad=analytical_grad)
-        T_chain = T_chain.transpose(0, 1)  # (F, B, 4, 4) -> (B, F, 4, 4): the one layout conversion
+    def state(
+        self, pose: torch.Tensor, jacobians: Jacobians = "none", check: bool = True, analytical_grad: bool = True
+    ) -> HandState:
+        """Forward kinematics of poses ``(..., 27)``, with the Jacobians asked for.
+
+        Args:
+            pose: ``(..., 27)`` in the model's dtype and on its device.
+            jacobians: ``"none"``; ``"keypoints"`` (``J_keypoints``); ``"segments"`` (``J_means`` and
+                ``J_rotations``, no covariances: what the estimator needs); ``"all"``.
+            check: check the pose (shape, dtype, device and finiteness; the finiteness check syncs with a GPU).
+                The estimator's loops pass ``False``: their poses come from checked inputs.
+            analytical_grad: pytorch-kinematics' analytic backward (``False``: autograd through its forward,
+                which supports double backward).
+
+        Returns:
+            A :class:`HandState` whose fields keep the poses' leading dims.
+        """
+        if jacobians not in _JACOBIANS:
+            raise TorchhandError(f"jacobians: expected one of {_JACOBIANS}, got {jacobians!r}")
+        if check:
+            self._check_pose(pose)
+        lead = pose.shape[:-1]
+        st = self._flat_state(pose.reshape(-1, NUM_PARAMS), jacobians, analytical_grad)
+        return st if len(lead) == 1 else st.reshape(*lead)
+
+    def _flat_state(self, pose: torch.Tensor, jacobians: str, analytical_grad: bool) -> HandState:
+        K, J = NUM_SEGMENTS, NUM_KEYPOINTS
+        T_chain = self.chain.forward(pose[:, JOINTS], analytical_grad=analytical_grad)  # (B, F, 4, 4)
         T_palm = palm_transform(pose)[:, None]
         T_all = T_palm @ T_chain[:, self._frames]
-        T_seg, T_kp, T_j = T_all[:, :16], T_all[:, 16:37], T_all[:, 37:]
+        T_seg, T_kp, T_j = T_all[:, :K], T_all[:, K : K + J], T_all[:, K + J :]
         R = T_seg[..., :3, :3]
         means = (R @ self.segment_means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
-        # the estimator builds its precisions from R itself: no covariances for it
         covs = None if jacobians == "segments" else R @ self.segment_covariances_local @ R.transpose(-1, -2)
         keypoints = T_kp[..., :3, 3]
         st = HandState(T_seg, means, covs, keypoints)
-        if jacobians:
-            axes = (T_j[..., :3, :3] @ self.axes[..., None]).squeeze(-1)
-            origins = T_j[..., :3, 3]
-            R_palm, c = T_palm[:, 0, :3, :3], pose[:, :3]
-            if jacobians == "keypoints":
-                st.J_keypoints = point_jacobian(keypoints, self._point_joints[16:], axes, origins, R_palm, c)
-                return st
-            if jacobians == "segments":  # what the estimator needs: means and rotations only
-                st.J_means = point_jacobian(means, self._point_joints[:16], axes, origins, R_palm, c)
-            else:
-                points = torch.cat([means, keypoints], 1)
-                J = point_jacobian(points, self._point_joints, axes, origins, R_palm, c)
-                st.J_means, st.J_keypoints = J[:, :16], J[:, 16:]
-            Jr = pose.new_zeros(pose.shape[0], 16, 3, 27)
-            Jr[..., 3:6] = R_palm[:, None]
-            Jr[..., 6:] = (axes[:, None] * self.segment_moved_by[None, :, :, None]).transpose(-1, -2)
-            st.J_rotations = Jr
+        if jacobians == "none":
+            return st
+        axes = (T_j[..., :3, :3] @ self.axes[..., None]).squeeze(-1)
+        origins = T_j[..., :3, 3]
+        R_palm, c = T_palm[:, 0, :3, :3], pose[:, PALM_T]
+        if jacobians == "keypoints":
+            st.J_keypoints = point_jacobian(keypoints, self.point_joints[K:], axes, origins, R_palm, c)
+            return st
+        if jacobians == "segments":
+            st.J_means = point_jacobian(means, self.point_joints[:K], axes, origins, R_palm, c)
+        else:
+            points = torch.cat([means, keypoints], 1)
+            Jp = point_jacobian(points, self.point_joints, axes, origins, R_palm, c)
+            st.J_means, st.J_keypoints = Jp[:, :K], Jp[:, K:]
+        Jr = pose.new_zeros(pose.shape[0], K, 3, NUM_PARAMS)
+        Jr[..., PALM_R] = R_palm[:, None]
+        Jr[..., JOINTS] = (axes[:, None] * self.segment_moved_by[None, :, :, None]).transpose(-1, -2)
+        st.J_rotations = Jr
         return st
 
     def segment_frames(self, pose: torch.Tensor) -> torch.Tensor:
         """World transforms ``T_world_segment (..., 16, 4, 4)`` of poses ``(..., 27)``."""
-        return self.state(pose).T_world_segment.reshape(*pose.shape[:-1], 16, 4, 4)
+        return self.state(pose).T_world_segment
 
     def gaussians(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Segment means ``(..., 16, 3)`` and covariances ``(..., 16, 3, 3)``.
@@ -232,18 +308,16 @@ class HandModel(nn.Module):
         Each covariance is the second moment of the segment's uniformly filled solids, rotated into the world.
         """
         st = self.state(pose)
-        lead = pose.shape[:-1]
-        return st.means.reshape(*lead, 16, 3), st.covariances.reshape(*lead, 16, 3, 3)
+        return st.means, st.covariances
 
     def keypoints(self, pose: torch.Tensor) -> torch.Tensor:
         """The 21 keypoints ``(..., 21, 3)`` in :attr:`keypoint_names` order."""
-        return self.state(pose).keypoints.reshape(*pose.shape[:-1], 21, 3)
+        return self.state(pose).keypoints
 
     def keypoint_jacobian(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Keypoints ``(..., 21, 3)`` and their Jacobian ``(..., 21, 3, 27)``."""
-        st = self.state(pose, jacobians=True)
-        lead = pose.shape[:-1]
-        return st.keypoints.reshape(*lead, 21, 3), st.J_keypoints.reshape(*lead, 21, 3, 27)
+        st = self.state(pose, jacobians="keypoints")
+        return st.keypoints, st.J_keypoints
 
     def segment_jacobians(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Jacobians of the segment means ``(..., 16, 3, 27)`` and orientations ``(..., 16, 3, 27)``.
@@ -251,9 +325,8 @@ class HandModel(nn.Module):
         The orientation Jacobian maps a parameter change to the segment's world angular velocity ``w``, so
         ``dR = [w]_x R``; the palm rotation is a local increment ``R_palm exp(delta)``.
         """
-        st = self.state(pose, jacobians=True)
-        lead = pose.shape[:-1]
-        return st.J_means.reshape(*lead, 16, 3, 27), st.J_rotations.reshape(*lead, 16, 3, 27)
+        st = self.state(pose, jacobians="segments")
+        return st.J_means, st.J_rotations
 
     def cylinders(self, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """The hand's solid cylinders posed: ``start, end (..., P, 3)``, ``radius (P,)``, ``segment (P,)``."""
@@ -269,11 +342,11 @@ class HandModel(nn.Module):
         """
         B = keypoints.shape[0]
         pose = self.rest_pose(B) if pose is None else pose.clone()
-        zero_palm = torch.cat([torch.zeros_like(pose[:, :6]), pose[:, 6:]], -1)
-        src = self._state(zero_palm, False).keypoints[:, PALM_KEYPOINTS]
+        zero_palm = torch.cat([torch.zeros_like(pose[:, PALM]), pose[:, JOINTS]], -1)
+        src = self.state(zero_palm, check=False).keypoints[:, PALM_KEYPOINTS]
         R, t = so3.kabsch(src, keypoints[:, PALM_KEYPOINTS])
-        pose[:, :3] = t
-        pose[:, 3:6] = so3.log(R)
+        pose[:, PALM_T] = t
+        pose[:, PALM_R] = so3.log(R)
         return pose
 
     def fit_keypoints(
@@ -294,7 +367,7 @@ class HandModel(nn.Module):
         """
         check_tensor(keypoints, "... 21 3", "keypoints")
         lead = keypoints.shape[:-2]
-        target = keypoints.reshape(-1, 21, 3)
+        target = keypoints.reshape(-1, NUM_KEYPOINTS, 3)
         if target.dtype != self.dtype:
             raise DTypeError(f"keypoints: expected {self.dtype} like the model, got {target.dtype}")
         check_same_device(target, self.lower, names=("keypoints", "model"))
@@ -302,37 +375,39 @@ class HandModel(nn.Module):
         if init is None:
             x0 = self.place_palm(target)
         else:
-            x0 = self._check_pose(init)
+            self._check_pose(init)
+            x0 = init.reshape(-1, NUM_PARAMS)
             if x0.shape[0] != B:
                 raise ModelError(f"init: expected {B} poses to match the keypoints, got {x0.shape[0]}")
         sw = None
         if weights is not None:
             check_tensor(weights, "... 21", "weights")
-            sw = weights.reshape(B, 21, 1, 1).clamp(min=0).sqrt()
+            sw = weights.reshape(B, NUM_KEYPOINTS, 1, 1).clamp(min=0).sqrt()
+        M = 3 * NUM_KEYPOINTS
 
         def residual(x):
-            st = self._state(x, "keypoints")
+            st = self.state(x, "keypoints", check=False)
             r = st.keypoints - target
             J = st.J_keypoints
             if sw is not None:
                 r, J = r * sw[..., 0], J * sw
-            return r.reshape(B, 63), J.reshape(B, 63, 27)
+            return r.reshape(B, M), J.reshape(B, M, NUM_PARAMS)
 
-        cost_tol = 0.5 * 63 * tolerance**2
+        cost_tol = 0.5 * M * tolerance**2
         pose, info = gauss_newton(
             residual, x0, retract_pose, self.lower, self.upper, max_iters=max_iters, cost_tol=cost_tol
         )
-        pose = pose.reshape(*lead, 27)
+        pose = pose.reshape(*lead, NUM_PARAMS)
         return (pose, info) if return_info else pose
 
     def random_pose(self, *batch_shape: int, generator: torch.Generator | None = None, margin: float = 0.0):
         """Joint angles uniform within the limits (shrunk by ``margin`` rad), palm at the origin unrotated."""
         n = int(np.prod(batch_shape)) if batch_shape else 1
-        u = torch.rand(n, 21, generator=generator, dtype=torch.float64).to(self.device, self.dtype)
-        lo, hi = self.lower[6:] + margin, self.upper[6:] - margin
+        u = torch.rand(n, NUM_JOINTS, generator=generator, dtype=torch.float64).to(self.device, self.dtype)
+        lo, hi = self.lower[JOINTS] + margin, self.upper[JOINTS] - margin
         pose = self.rest_pose(n)
-        pose[:, 6:] = lo + u * (hi - lo)
-        return pose.reshape(*batch_shape, 27)
+        pose[:, JOINTS] = lo + u * (hi - lo)
+        return pose.reshape(*batch_shape, NUM_PARAMS)
 
     def extra_repr(self) -> str:
         return f"side={self.side!r}, name={self.description.name!r}, dtype={self.dtype}"

@@ -1,9 +1,9 @@
 """Evaluation of the tracker on many sequence files: batched tracking, metrics, a report folder.
 
 :func:`evaluate` reads the sequence files of :class:`EvalConfig` (a folder means all its ``*.h5``, sorted),
-tracks them together in batches of ``batch_size`` sequences with :func:`torchhand.tracker.track` (shorter
+tracks them together in batches of ``batch_size`` sequences with :func:`torchhand.estimate.tracker.track` (shorter
 sequences padded with empty frames, smaller voxel sets with masked points), scores every sequence and all
-frames pooled with :func:`torchhand.metrics.summarize` and writes into ``out``:
+frames pooled with :func:`torchhand.eval.metrics.summarize` and writes into ``out``:
 
 - ``report.json``: format, machine, settings, timing, per-sequence and overall metrics, skipped files;
 - ``per_sequence.csv``: one row of headline numbers per sequence;
@@ -36,9 +36,9 @@ from pathlib import Path
 
 import torch
 
-from .ecm import ECMConfig
-from .errors import FileFormatError, TorchhandError
-from .io_utils import atomic_write_text
+from torchhand.atomic import atomic_write_text
+from torchhand.errors import FileFormatError, TorchhandError
+from torchhand.estimate.ecm import ECMConfig
 
 __all__ = [
     "REPORT_FORMAT",
@@ -72,7 +72,7 @@ class EvalConfig:
         voxel_size: voxel edge (m) for carving files without ``/points`` from their silhouettes.
         hand, side: the hand model (:meth:`HandModel.load`).
         plots: write the PNG plots.
-        failure_threshold: metres, see :func:`torchhand.metrics.failure_rate`.
+        failure_threshold: metres, see :func:`torchhand.eval.metrics.failure_rate`.
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -149,7 +149,7 @@ class _Skip(Exception):
 
 
 def _carve(seq, voxel_size: float, device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    from .simulate import carve_sequence
+    from torchhand.observe.simulate import carve_sequence
 
     if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
         raise _Skip("no /points and no silhouettes to carve")
@@ -158,7 +158,7 @@ def _carve(seq, voxel_size: float, device: str) -> tuple[torch.Tensor, torch.Ten
 
 def _load(index: int, path: str | os.PathLike, config: EvalConfig) -> _Item:
     """Read (and carve, when it has no ``/points``) one sequence; raises ``_Skip(reason)`` to skip the file."""
-    from .io import read_sequence
+    from torchhand.data.io import read_sequence
 
     try:
         seq = read_sequence(path)
@@ -202,7 +202,7 @@ def _track_batch(model, items: list[_Item], config: EvalConfig) -> tuple[list[di
     Each result is a dict of CPU tensors cut to the sequence's length: ``pose (T, 27)``, ``keypoints (T, 21, 3)``,
     ``iterations``, ``converged``, ``empty`` ``(T,)``.
     """
-    from .tracker import track
+    from torchhand.estimate.tracker import track
 
     dev, dt = model.device, model.dtype
     points, mask = _pad(items, dev, dt)
@@ -329,7 +329,7 @@ def _tracking_stats(iterations: torch.Tensor, converged: torch.Tensor, empty: to
 
 
 def _summary(records: list[dict], failure_threshold: float) -> dict:
-    from .metrics import joint_angle_summary, summarize
+    from torchhand.eval.metrics import joint_angle_summary, summarize
 
     kp = torch.cat([r["keypoints"].double() for r in records])
     true = torch.cat([r["true_keypoints"] for r in records])
@@ -378,8 +378,8 @@ def _csv(sequences: list[dict]) -> str:
 
 
 def _plots(out: Path, sequences: list[dict], records: list[dict], overall: dict) -> dict:
-    from . import viz
-    from .metrics import mean_keypoint_error
+    from torchhand import viz
+    from torchhand.eval.metrics import mean_keypoint_error
 
     plots = out / "plots"
     listing: dict = {"overall_curve": None, "sequences": {}}
@@ -418,7 +418,7 @@ def _plots(out: Path, sequences: list[dict], records: list[dict], overall: dict)
 
 
 def _report(config: EvalConfig, records: list[dict], world_size: int, timing: dict) -> dict:
-    from .benchmark import machine_info
+    from torchhand.bench.timing import machine_info
 
     done = [r for r in records if r["skipped"] is None]
     skipped = [{"index": r["index"], "path": r["path"], "reason": r["skipped"]} for r in records if r["skipped"]]
@@ -483,7 +483,7 @@ def evaluate(config: EvalConfig) -> dict | None:
         FileNotFoundError: an input path does not exist. EvaluationError: no files, an empty folder, or no
         sequence could be evaluated (every file skipped).
     """
-    from .model import HandModel
+    from torchhand.hand.model import HandModel
 
     t_start = time.perf_counter()
     files = find_sequences(config.inputs)

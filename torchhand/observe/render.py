@@ -20,8 +20,8 @@ from collections.abc import Sequence
 
 import torch
 
-from torchhand.cameras import Cameras
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
+from torchhand.observe.cameras import Cameras
 
 __all__ = [
     "render_silhouettes",

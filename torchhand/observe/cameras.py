@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from torchhand.atomic import atomic_write_text
 from torchhand.errors import (
     DeviceError,
     FileFormatError,
@@ -31,7 +32,6 @@ from torchhand.errors import (
     check_same_device,
     check_tensor,
 )
-from torchhand.io_utils import atomic_write_text
 
 __all__ = ["Cameras", "default_rig", "look_at", "check_visibility"]
 

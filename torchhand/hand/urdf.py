@@ -1,12 +1,10 @@
-"""The hand's kinematic description from URDF, and batched forward kinematics with analytic Jacobians.
+"""Hand URDFs: parsing and checking the description, and the one adapter around pytorch-kinematics.
 
 A URDF is parsed twice: by pytorch-kinematics (the chain whose forward kinematics we run) and here (the joint
-axes, limits and the solid geometry of each segment, which pytorch-kinematics does not expose). The palm pose
-(translation ``c`` and axis-angle ``omega``, world frame) is applied outside the chain, because
-pytorch-kinematics has no floating base.
-
-Pose layout ``(..., 27)``: ``[c (3), omega (3), theta (21)]``. Jacobians take the palm rotation as a local
-increment: ``R_palm <- R_palm exp(delta)``.
+axes, limits and the solid geometry of each segment, which pytorch-kinematics does not expose).
+:class:`KinematicChain` is the only place that touches pytorch-kinematics: it keeps the fixed joint offsets in
+float64 (pytorch-kinematics 0.10 rounds them through float32 while parsing), moves with ``.to()``, and turns
+the chain's frames-first output into the package's batch-first layout.
 """
 
 from __future__ import annotations
@@ -19,11 +17,11 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 
-from . import so3
-from .errors import ModelError
-from .shape import JOINT_NAMES, KEYPOINT_FRAMES, SEGMENT_NAMES, _rpy_to_matrix
+from torchhand.errors import ModelError
+from torchhand.hand.shape import rpy_to_matrix
+from torchhand.layout import JOINT_NAMES, KEYPOINT_FRAMES, NUM_SEGMENTS, SEGMENT_NAMES
 
-__all__ = ["Primitive", "HandDescription", "parse_urdf", "palm_transform", "point_jacobian"]
+__all__ = ["Primitive", "HandDescription", "KinematicChain", "parse_urdf"]
 
 
 @dataclass(frozen=True)
@@ -85,9 +83,9 @@ class HandDescription:
 
         The solids of one segment are assumed not to overlap; their moments combine by volume.
         """
-        vol = np.zeros(16)
-        mean = np.zeros((16, 3))
-        second = np.zeros((16, 3, 3))
+        vol = np.zeros(NUM_SEGMENTS)
+        mean = np.zeros((NUM_SEGMENTS, 3))
+        second = np.zeros((NUM_SEGMENTS, 3, 3))
         for p in self.primitives:
             m, C = p.moments()
             vol[p.segment] += p.volume
@@ -112,12 +110,12 @@ def _origin(el) -> np.ndarray:
     T = np.eye(4)
     o = el.find("origin") if el is not None else None
     if o is not None:
-        T[:3, :3] = _rpy_to_matrix(_floats(o.get("rpy", "0 0 0"), 3, "origin rpy"))
+        T[:3, :3] = rpy_to_matrix(_floats(o.get("rpy", "0 0 0"), 3, "origin rpy"))
         T[:3, 3] = _floats(o.get("xyz", "0 0 0"), 3, "origin xyz")
     return T
 
 
-def parse_urdf(text: str) -> tuple[HandDescription, pk.Chain]:
+def parse_urdf(text: str) -> tuple[HandDescription, KinematicChain]:
     """Check a hand URDF and load it with pytorch-kinematics.
 
     Raises:
@@ -195,7 +193,7 @@ def parse_urdf(text: str) -> tuple[HandDescription, pk.Chain]:
             f"URDF: joints must appear in the order {list(JOINT_NAMES)}, "
             f"pytorch-kinematics read {chain.get_joint_parameter_names()}"
         )
-    _restore_float64_offsets(chain, origin_of_link)
+    kin = KinematicChain(chain, _float64_offsets(chain, origin_of_link))
     desc = HandDescription(
         urdf=text,
         name=root.get("name", "hand"),
@@ -208,11 +206,11 @@ def parse_urdf(text: str) -> tuple[HandDescription, pk.Chain]:
         parent=parent,
         joint_of_link=joint_of_link,
     )
-    return desc, chain
+    return desc, kin
 
 
-def _restore_float64_offsets(chain: pk.Chain, origin_of_link: dict[str, np.ndarray]) -> None:
-    """Replace the chain's fixed joint offsets by float64 ones computed from the URDF text.
+def _float64_offsets(chain: pk.Chain, origin_of_link: dict[str, np.ndarray]) -> torch.Tensor:
+    """The chain's fixed joint offsets ``(F, 4, 4)`` in float64, recomputed from the URDF text.
 
     pytorch-kinematics 0.10 converts every ``rpy`` through float32 while parsing, so a float64 chain would
     carry rotations that are orthonormal only to ~1e-8 and analytic Jacobians would disagree with autograd at
@@ -224,62 +222,47 @@ def _restore_float64_offsets(chain: pk.Chain, origin_of_link: dict[str, np.ndarr
     parsed = chain._static_offsets.to(torch.float64)
     if (offsets - parsed).abs().max() > 1e-5:
         raise ModelError("URDF: link origins are not supported; put every offset on the joints")
-    chain._static_offsets = offsets.to(chain.dtype)
-    chain._static_offsets_f64 = offsets
+    return offsets
 
 
-def palm_transform(pose: torch.Tensor) -> torch.Tensor:
-    """World transform of the palm ``(B, 4, 4)`` from poses ``(B, 27)``."""
-    T = torch.zeros(*pose.shape[:-1], 4, 4, dtype=pose.dtype, device=pose.device)
-    T[..., :3, :3] = so3.exp(pose[..., 3:6])
-    T[..., :3, 3] = pose[..., :3]
-    T[..., 3, 3] = 1.0
-    return T
-
-
-def moving_joint_table(moved_by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Compact form of an ``(M, 21)`` mask: joint indices ``(M, W)`` and validity ``(M, W)``, W = max count.
-
-    Padding entries point at a dummy joint 21.
-    """
-    counts = moved_by.sum(1).astype(int)
-    W = max(1, int(counts.max()))
-    idx = np.full((moved_by.shape[0], W), moved_by.shape[1], dtype=np.int64)
-    for m, row in enumerate(moved_by):
-        js = np.flatnonzero(row)
-        idx[m, : len(js)] = js
-    return idx, idx < moved_by.shape[1]
-
-
-def point_jacobian(
-    points: torch.Tensor,
-    joint_idx: torch.Tensor,
-    axes: torch.Tensor,
-    origins: torch.Tensor,
-    R_palm: torch.Tensor,
-    centre: torch.Tensor,
-) -> torch.Tensor:
-    """Jacobian ``(B, M, 3, 27)`` of world points attached to the hand.
+class KinematicChain:
+    """A pytorch-kinematics chain with float64 joint offsets, ``.to()`` and batch-first forward kinematics.
 
     Args:
-        points: ``(B, M, 3)`` world positions.
-        joint_idx: ``(M, W)`` indices of the joints that move each point (:func:`moving_joint_table`), padded
-            with the dummy index 21.
-        axes: ``(B, 21, 3)`` joint axes in world. origins: ``(B, 21, 3)`` points on the axes.
-        R_palm: ``(B, 3, 3)`` palm rotation. centre: ``(B, 3)`` palm centre.
-
-    For a revolute joint with world axis ``a`` through ``o``, ``dp/dtheta = a x (p - o)``; the palm
-    translation is the identity and the local rotation increment gives ``(R_palm e_k) x (p - c)``.
+        chain: the parsed ``pytorch_kinematics.Chain``.
+        offsets: ``(F, 4, 4)`` float64 fixed offsets of its frames (:func:`parse_urdf` computes them).
     """
-    B, M, _ = points.shape
-    W = joint_idx.shape[1]
-    J = points.new_zeros(B, M, 3, 28)
-    J[..., :3] = torch.eye(3, dtype=points.dtype, device=points.device)
-    J[..., 3:6] = -so3.skew(points - centre[:, None, :]) @ R_palm[:, None]
-    pad = axes.new_zeros(B, 1, 3)
-    a = torch.cat([axes, pad], 1)[:, joint_idx]  # (B, M, W, 3); the dummy joint has a zero axis
-    o = torch.cat([origins, pad], 1)[:, joint_idx]
-    cross = torch.linalg.cross(a, points[:, :, None, :] - o, dim=-1)  # (B, M, W, 3)
-    index = (joint_idx + 6).expand(B, M, W)[:, :, None, :].expand(B, M, 3, W)
-    J.scatter_(-1, index, cross.transpose(-1, -2))
-    return J[..., :27]
+
+    def __init__(self, chain: pk.Chain, offsets: torch.Tensor):
+        self.pk_chain = chain
+        self._offsets = offsets.to(torch.float64)
+        self._sync_offsets()
+
+    def _sync_offsets(self) -> None:
+        # re-derived from the float64 copy on every move, so float32 -> float64 keeps no float32 rounding
+        self.pk_chain._static_offsets = self._offsets.to(self.pk_chain.device, self.pk_chain.dtype)
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> KinematicChain:
+        """Move the chain (in place, like ``pytorch_kinematics.Chain.to``) and return it."""
+        self.pk_chain = self.pk_chain.to(dtype=dtype, device=device)
+        self._sync_offsets()
+        return self
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.pk_chain.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return torch.device(self.pk_chain.device)
+
+    def frame_index(self, name: str) -> int:
+        """Index of frame ``name`` in the output of :meth:`forward`."""
+        return self.pk_chain.frame_to_idx[name]
+
+    def forward(self, theta: torch.Tensor, analytical_grad: bool = True) -> torch.Tensor:
+        """Transforms ``T_palm_frame (B, F, 4, 4)`` of every frame for joint angles ``theta (B, 21)``.
+
+        pytorch-kinematics returns ``(F, B, 4, 4)``; this is the one place that converts to batch first.
+        """
+        return self.pk_chain.forward_kinematics_tensor(theta, analytical_grad=analytical_grad).transpose(0, 1)

@@ -2,23 +2,23 @@
 
 Method (after kornia's ``benchmarks/README.md``; house style principle 11): public API only; inputs built on
 the CPU from fixed seeds, then moved to the device; every workload runs once untimed (warm-up, whose output
-gives the accuracy columns), then ``repeats`` timed runs through :func:`torchhand.benchmark.time_fn` (CUDA
+gives the accuracy columns), then ``repeats`` timed runs through :func:`torchhand.bench.timing.time_fn` (CUDA
 synchronised inside the timed region); reported as medians with the interquartile range, per frame. The
 number of repeats adapts to the workload's cost (``min_repeats``..``max_repeats`` within ``budget_s``).
 Sweeps: batch size and voxels per frame (carving: grid size; tracking: voxel size). Machine, versions and
-commit are recorded by :func:`torchhand.benchmark.write_json`, with a calibration time (a fixed elementwise op,
+commit are recorded by :func:`torchhand.bench.timing.write_json`, with a calibration time (a fixed elementwise op,
 before and after) that exposes a machine slowed down by its neighbours.
 
 Workloads:
 
-- **carving**: :func:`torchhand.sfs.carve` of a ``grid^3`` grid (0.25 m cube) from ``cameras`` silhouettes of
+- **carving**: :func:`torchhand.observe.sfs.carve` of a ``grid^3`` grid (0.25 m cube) from ``cameras`` silhouettes of
   ``resolution^2`` pixels, rendered once from one hand pose and repeated along the batch; the grid's
   projection is cached (the steady state of a fixed rig and grid), silhouettes dilated by one pixel.
-- **tracking**: one :func:`torchhand.ecm.ecm` fit per frame (``ECMConfig`` defaults) of filled-cylinder voxels
-  (:func:`torchhand.voxels.fill_cylinders`) of random in-limit poses, started from the true pose perturbed
+- **tracking**: one :func:`torchhand.estimate.ecm.ecm` fit per frame (``ECMConfig`` defaults) of filled-cylinder voxels
+  (:func:`torchhand.observe.voxels.fill_cylinders`) of random in-limit poses, started from the true pose perturbed
   (:class:`Perturbation`); method ``exact`` everywhere, ``paper`` at a subset.
 - **baseline**: what users write today without this library: the same hand (pytorch-kinematics forward
-  kinematics of ``model.chain`` plus the palm transform) fitted to the same voxels from the same starting
+  kinematics of ``model.chain.pk_chain`` plus the palm transform) fitted to the same voxels from the same starting
   poses by :class:`torch.optim.Adam` on a symmetric Chamfer loss between points fixed in the segments' frames
   and the voxels. Keypoint error is recorded against wall time for both methods; the result is the time each
   needs to reach the same mean keypoint error.
@@ -36,17 +36,17 @@ from pathlib import Path
 
 import torch
 
-from . import so3
-from .benchmark import print_table, time_fn, write_json
-from .cameras import default_rig
-from .ecm import ECMConfig, ecm
-from .errors import DeviceError, TorchhandError
-from .kinematics import palm_transform
-from .model import HandModel
-from .render import render_silhouettes
-from .sfs import Grid, carve, project_grid
-from .shape import SEGMENT_NAMES
-from .voxels import fill_cylinders
+from torchhand import so3
+from torchhand.bench.timing import print_table, time_fn, write_json
+from torchhand.errors import DeviceError, TorchhandError
+from torchhand.estimate.ecm import ECMConfig, ecm
+from torchhand.hand.kinematics import palm_transform
+from torchhand.hand.model import HandModel
+from torchhand.layout import SEGMENT_NAMES
+from torchhand.observe.cameras import default_rig
+from torchhand.observe.render import render_silhouettes
+from torchhand.observe.sfs import Grid, carve, project_grid
+from torchhand.observe.voxels import fill_cylinders
 
 __all__ = [
     "Perturbation",
@@ -280,7 +280,7 @@ def bench_carving(
     resolution: int = 256,
     config: BenchConfig | None = None,
 ) -> list[dict]:
-    """Milliseconds per frame and frames per second of :func:`torchhand.sfs.carve` against batch size.
+    """Milliseconds per frame and frames per second of :func:`torchhand.observe.sfs.carve` against batch size.
 
     Silhouettes ``(1, C, H, W)`` of one hand pose are rendered once and repeated along the batch; the grid
     (``grid^3`` voxels over a 0.25 m cube) is projected once and cached. Returns one row per batch size.
@@ -314,7 +314,7 @@ def bench_tracking(
     method: str = "exact",
     config: BenchConfig | None = None,
 ) -> list[dict]:
-    """One :func:`torchhand.ecm.ecm` fit per frame (``ECMConfig`` defaults) against batch size and voxel size.
+    """One :func:`torchhand.estimate.ecm.ecm` fit per frame (``ECMConfig`` defaults) against batch size and voxel size.
 
     Frames come from :func:`benchmark_frames` (one pool per voxel size, the first ``b`` frames per batch).
     Rows report ms/frame, frames/s, mean voxels per frame, mean iterations, the fraction converged and the mean
@@ -366,7 +366,7 @@ class ChamferFit:
 
     The points are the voxel centres (``voxel_size`` apart) of the hand's filled cylinders at the rest pose,
     expressed in their segments' frames. :meth:`posed` maps them to the world for poses ``(B, 27)`` through
-    ``model.chain.forward_kinematics_tensor`` and :func:`torchhand.kinematics.palm_transform`, differentiably.
+    ``model.chain.pk_chain.forward_kinematics_tensor`` and :func:`torchhand.hand.kinematics.palm_transform`, differentiably.
     :meth:`loss` is the symmetric Chamfer distance ``mean_v min_q |v - q| + mean_q min_v |q - v|`` per frame
     between ``n`` voxels and ``n`` model points, both resampled uniformly at every call (with replacement).
 
@@ -385,11 +385,11 @@ class ChamferFit:
         self.points_local = (T[:, :3, :3].transpose(-1, -2) @ (pts - T[:, :3, 3])[..., None]).squeeze(-1)
         self.segment = seg
         self.model = model
-        self._frames = [model.chain.frame_to_idx[n] for n in SEGMENT_NAMES]
+        self._frames = [model.chain.pk_chain.frame_to_idx[n] for n in SEGMENT_NAMES]
 
     def posed(self, pose: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """World points ``(B, M, 3)`` of the model points ``index (M,)`` (default all) at poses ``(B, 27)``."""
-        T_chain = self.model.chain.forward_kinematics_tensor(pose[:, 6:]).transpose(0, 1)  # (B, F, 4, 4)
+        T_chain = self.model.chain.pk_chain.forward_kinematics_tensor(pose[:, 6:]).transpose(0, 1)  # (B, F, 4, 4)
         T = palm_transform(pose)[:, None] @ T_chain[:, self._frames]  # (B, 16, 4, 4)
         seg = self.segment if index is None else self.segment[index]
         local = self.points_local if index is None else self.points_local[index]

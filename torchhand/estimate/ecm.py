@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ShapeError, check_mask, check_same_device, check_tensor
-from .mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
-from .model import HandModel, retract_pose
-from .mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
-from .solver import damped_step
+from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
+from torchhand.estimate.mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
+from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
+from torchhand.hand.model import HandModel, retract_pose
+from torchhand.solver import damped_step
 
 __all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "estimate_voxel_size", "WIDE_BASIN"]
 
@@ -40,7 +40,7 @@ class ECMConfig:
         compact_fraction: the exact loop drops converged frames from its working batch once fewer than this
             fraction of it are still iterating.
         support_weight: extra pull on the joints of a segment with fewer voxels than its volume predicts, per
-            missing voxel (see :func:`torchhand.mstep.prior_weights`).
+            missing voxel (see :func:`torchhand.estimate.mstep.prior_weights`).
         extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
         outlier_density: the outlier component's density in the final stage: ``"box"`` (uniform over the
             voxels' bounding box) or ``"occupied"`` (uniform over the occupied volume, ``1 / (N v^3)``: a segment
@@ -239,7 +239,7 @@ def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
 
     for _ in range(config.max_iters if len(W) else 0):
         pose_w, prior_w = w["pose"], w["prior"]
-        st = model._state(pose_w, "segments")
+        st = model.state(pose_w, "segments", check=False)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, resp_out, ll = _e_step_kn(w["feats"], w["mask"], st.means, P, logdet, w["lw"], w["olog"])
         stats = _statistics_kn(w["feats"], resp)
@@ -285,7 +285,7 @@ def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, fl
     converged = torch.zeros(B, dtype=torch.bool, device=dev)
     loglik = torch.full((B,), -math.inf, dtype=dt, device=dev)
     for _ in range(config.max_iters):
-        st = model._state(pose, False)
+        st = model.state(pose, check=False)
         P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
         resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
         stats = _statistics_kn(feats, resp)

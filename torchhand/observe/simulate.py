@@ -11,12 +11,12 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from . import render, voxels
-from .cameras import Cameras, check_visibility, default_rig
-from .errors import ObservationError, TorchhandError
-from .io import Sequence
-from .model import HandModel
-from .sfs import Grid, carve, occupancy_to_points
+from torchhand.data.io import Sequence
+from torchhand.errors import ObservationError, TorchhandError
+from torchhand.hand.model import HandModel
+from torchhand.observe import render, voxels
+from torchhand.observe.cameras import Cameras, check_visibility, default_rig
+from torchhand.observe.sfs import Grid, carve, occupancy_to_points
 
 __all__ = [
     "SimulationConfig",
@@ -186,7 +186,7 @@ def simulate_sequence(
     cameras: Cameras | None = None,
     render_silhouettes: bool = True,
 ) -> Sequence:
-    """A complete sequence (see :mod:`torchhand.io`): cameras, silhouettes, voxels, ground truth.
+    """A complete sequence (see :mod:`torchhand.data.io`): cameras, silhouettes, voxels, ground truth.
 
     ``cameras`` default to :func:`default_rig` around the palm centre of the first frame. Voxels are the
     filled cylinders (``voxels="cylinders"``), the visual hull carved from the silhouettes (``"hull"``) or

@@ -1,0 +1,1 @@
+"""Benchmarks: timing helpers and the benchmark suites behind ``torchhand bench``."""

@@ -1,0 +1,1 @@
+"""Evaluation: accuracy metrics and the multi-sequence evaluation (torchrun-sharded) with its report."""

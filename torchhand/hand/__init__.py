@@ -1,0 +1,26 @@
+"""The hand: its measured shape, the URDF and its kinematics, the :class:`HandModel`, and motions.
+
+Knows nothing of voxels, cameras or files (beyond its own URDF and shape JSON).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from torchhand.lazy import lazy_exports
+
+_LAZY = {
+    "HandShape": "torchhand.hand.shape",
+    "HandModel": "torchhand.hand.model",
+    "HandState": "torchhand.hand.model",
+    "retract_pose": "torchhand.hand.model",
+    "motions": "torchhand.hand.motions",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
+
+if TYPE_CHECKING:
+    from torchhand.hand import motions
+    from torchhand.hand.model import HandModel, HandState, retract_pose
+    from torchhand.hand.shape import HandShape
+
+__all__ = list(_LAZY)

@@ -1,0 +1,33 @@
+"""Observations of a hand: calibrated cameras, silhouettes, voxel sets, shape-from-silhouette, simulation.
+
+Everything here works on tensors; file formats live in :mod:`torchhand.data`.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from torchhand.lazy import lazy_exports
+
+_LAZY = {
+    "Cameras": "torchhand.observe.cameras",
+    "default_rig": "torchhand.observe.cameras",
+    "Grid": "torchhand.observe.sfs",
+    "carve": "torchhand.observe.sfs",
+    "render_silhouettes": "torchhand.observe.render",
+    "fill_cylinders": "torchhand.observe.voxels",
+    "SimulationConfig": "torchhand.observe.simulate",
+    "simulate_voxels": "torchhand.observe.simulate",
+    "render_sequence": "torchhand.observe.simulate",
+    "visual_hull": "torchhand.observe.simulate",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY)
+
+if TYPE_CHECKING:
+    from torchhand.observe.cameras import Cameras, default_rig
+    from torchhand.observe.render import render_silhouettes
+    from torchhand.observe.sfs import Grid, carve
+    from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
+    from torchhand.observe.voxels import fill_cylinders
+
+__all__ = list(_LAZY)
