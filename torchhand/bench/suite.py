@@ -366,7 +366,8 @@ class ChamferFit:
 
     The points are the voxel centres (``voxel_size`` apart) of the hand's filled cylinders at the rest pose,
     expressed in their segments' frames. :meth:`posed` maps them to the world for poses ``(B, 27)`` through
-    ``model.chain.pk_chain.forward_kinematics_tensor`` and :func:`torchhand.hand.kinematics.palm_transform`, differentiably.
+    ``model.chain.pk_chain.forward_kinematics_tensor`` and :func:`torchhand.hand.kinematics.palm_transform`,
+    differentiably.
     :meth:`loss` is the symmetric Chamfer distance ``mean_v min_q |v - q| + mean_q min_v |q - v|`` per frame
     between ``n`` voxels and ``n`` model points, both resampled uniformly at every call (with replacement).
 
