@@ -35,6 +35,8 @@ __all__ = [
     "plot_error_over_time",
     "plot_curve",
     "plot_success",
+    "new_figure",
+    "save_figure",
 ]
 
 #: indices (into the 21 joints) of the middle and ring fingers' joints: the joints of the paper's figure 5
@@ -58,13 +60,15 @@ def _shape(arr: np.ndarray, ndims: tuple[int, ...], tail: tuple[int, ...], name:
         raise ShapeError(f"{name}: expected shape {spec}, got {tuple(arr.shape)}")
 
 
-def _figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
+    """A matplotlib ``Figure`` of ``width x height`` inches on its own Agg canvas: no pyplot, no global backend."""
     fig = Figure(figsize=(width, height), dpi=100)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save(fig: Figure, path: str | os.PathLike) -> Path:
+def save_figure(fig: Figure, path: str | os.PathLike) -> Path:
+    """Write ``fig`` as PNG to ``path`` atomically (temporary file, then rename); returns the path."""
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png")
@@ -80,7 +84,7 @@ def _finish(fig: Figure, ax, path, xlabel: str, ylabel: str, title: str | None, 
         ax.set_title(title)
     ax.legend(fontsize=8, loc=legend_loc)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _per_frame(x, name: str, tail: tuple[int, ...]) -> list[np.ndarray]:
@@ -163,7 +167,7 @@ def plot_ellipsoids(
         raise TorchhandError(f"titles: expected {len(frames)} titles, one per frame, got {len(titles)}")
     cols = max(1, min(columns, len(frames)))
     rows = math.ceil(len(frames) / cols)
-    fig = _figure(4.0 * cols, 4.0 * rows)
+    fig = new_figure(4.0 * cols, 4.0 * rows)
     K = max(m.shape[0] for m in mus)
     colours = [_colour(k) for k in range(K)]
     for i, t in enumerate(frames):
@@ -193,7 +197,7 @@ def plot_ellipsoids(
         ax.tick_params(labelsize=6)
         ax.set_title(titles[i] if titles is not None else f"frame {t}", fontsize=9, pad=0)
     fig.subplots_adjust(left=0.02, right=0.95, bottom=0.04, top=0.93, wspace=0.1, hspace=0.15)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _colour(k: int):
@@ -241,7 +245,7 @@ def plot_joint_angles(
         raise TorchhandError(f"joint_names: expected 21 names, got {len(joint_names)}")
     cols = max(1, min(columns, len(idx)))
     rows = math.ceil(len(idx) / cols)
-    fig = _figure(3.2 * cols, 2.4 * rows + 0.6)
+    fig = new_figure(3.2 * cols, 2.4 * rows + 0.6)
     t = np.arange(truth.shape[0])
     for i, j in enumerate(idx):
         ax = fig.add_subplot(rows, cols, i + 1)
@@ -257,7 +261,7 @@ def plot_joint_angles(
     handles, labels = fig.axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="upper center", ncol=len(labels), fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ------------------------------------------------------------------------------------------ lines
@@ -275,7 +279,7 @@ def plot_error_over_time(
 ) -> Path:
     """Lines of a per-frame quantity: ``errors`` is ``{label: (T,)}`` (already in the unit of ``ylabel``)."""
     series = _series(errors, "errors")
-    fig = _figure(6.4, 3.6)
+    fig = new_figure(6.4, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     for n, (label, e) in enumerate(series.items()):
         if e.ndim != 1:
@@ -295,7 +299,7 @@ def plot_curve(
     """The worst-keypoint curve of several results: ``curves`` is ``{label: (thresholds_mm (M,), fractions (M,))}``."""
     if not isinstance(curves, Mapping) or not curves:
         raise TorchhandError("curves: expected a non-empty dict of label -> (thresholds_mm, fractions)")
-    fig = _figure(5.0, 4.0)
+    fig = new_figure(5.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     for n, (label, xy) in enumerate(curves.items()):
         try:
@@ -323,7 +327,7 @@ def plot_success(
     if x.ndim != 1:
         raise ShapeError(f"perturbations: expected shape (P,), got {x.shape}")
     series = _series(success, "success")
-    fig = _figure(5.0, 4.0)
+    fig = new_figure(5.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     for n, (label, y) in enumerate(series.items()):
         if y.shape != x.shape:
