@@ -6,10 +6,9 @@ import torch.nn.functional as F
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
 from torchhand.observe.cameras import Cameras, default_rig
+from torchhand.observe.morphology import dilate, erode
 from torchhand.observe.render import (
-    dilate,
     drop_camera,
-    erode,
     flip_pixels,
     ray_cylinder_hit,
     render_silhouettes,

@@ -5,11 +5,11 @@ import torch
 
 from torchhand.errors import DTypeError, ObservationError, ShapeError, TorchhandError
 from torchhand.observe.cameras import Cameras, default_rig, look_at
+from torchhand.observe.grid import Grid
 from torchhand.observe.render import drop_camera, render_silhouettes
 from torchhand.observe.sfs import (
-    Grid,
+    ProjectionCache,
     carve,
-    clear_projection_cache,
     occupancy_to_points,
     points_to_occupancy,
     project_grid,
@@ -84,13 +84,10 @@ def test_around_points_covers_valid_points():
         Grid.around_points(pts, 0.005, mask=torch.zeros(2, 30, dtype=torch.bool))
 
 
-def test_projection_uses_kornia_convention_and_is_cached():
-    clear_projection_cache()
+def test_projection_uses_kornia_convention():
     cams = default_rig(3, resolution=40)
     grid = Grid.from_box([-0.05] * 3, [0.05] * 3, 0.01)
     proj = project_grid(cams, grid)
-    assert project_grid(cams, grid) is proj
-    assert project_grid(cams, Grid.from_box([-0.05] * 3, [0.05] * 3, 0.02)) is not proj
     uv, depth = cams.project(grid.centers(torch.float32).reshape(-1, 3))
     seen = cams.in_image(uv, depth)
     assert torch.equal(proj.seen, seen)
@@ -294,3 +291,20 @@ def test_carve_cuda_matches_cpu(sphere_scene):
     gpu = carve(sil.cuda(), cams.to("cuda"), grid, dilate=1)
     assert int((gpu.cpu() != cpu).sum()) <= 1e-3 * cpu.numel()
     assert math.isfinite(float(gpu.sum()))
+
+
+def test_projection_cache_is_held_by_its_owner():
+    cams = default_rig(3, resolution=40)
+    grid = Grid.from_box([-0.05] * 3, [0.05] * 3, 0.01)
+    other = Grid.from_box([-0.05] * 3, [0.05] * 3, 0.02)
+    cache = ProjectionCache(size=1)
+    proj = cache.get(cams, grid)
+    assert cache.get(cams, grid) is proj  # a hit
+    assert ProjectionCache().get(cams, grid) is not proj  # no state shared between caches
+    assert cache.get(cams, other) is not proj and len(cache) == 1  # the oldest entry is evicted
+    assert cache.get(cams, grid) is not proj  # ... and recomputed on the next request
+    torch.testing.assert_close(cache.get(cams, grid).coords, proj.coords)
+    sil = torch.ones(2, 3, 40, 40, dtype=torch.bool)
+    assert torch.equal(carve(sil, cams, grid, projection=cache), carve(sil, cams, grid))
+    with pytest.raises(TorchhandError):
+        ProjectionCache(size=0)

@@ -26,8 +26,6 @@ from torchhand.observe.cameras import Cameras
 __all__ = [
     "render_silhouettes",
     "ray_cylinder_hit",
-    "erode",
-    "dilate",
     "flip_pixels",
     "drop_camera",
 ]
@@ -239,42 +237,6 @@ def _check_sil(sil: torch.Tensor, name: str = "sil") -> None:
     check_shape(sil, "... H W", name)
     if sil.dim() < 2:
         raise ShapeError(f"{name}: expected shape (..., H, W), got {tuple(sil.shape)}")
-
-
-def _pool(sil: torch.Tensor, pixels: int, maximum: bool) -> torch.Tensor:
-    """Separable ``(2k+1) x (2k+1)`` max (or min) filter, stride 1, the image border neutral.
-
-    Equal to ``F.max_pool2d(x, 2k+1, stride=1, padding=k)`` (of ``-x`` for the min), computed as running maxima
-    of shifted views, which is much faster than ``max_pool2d`` on the CPU and keeps the dtype (bool included).
-    """
-    _check_sil(sil)
-    k = int(pixels)
-    if k != pixels or k < 0:
-        raise TorchhandError(f"pixels: expected an int >= 0, got {pixels!r}")
-    op = torch.maximum if maximum else torch.minimum
-    out = sil.clone()
-    for dim in (-1, -2):
-        src = sil if dim == -1 else out.clone()
-        n = sil.shape[dim]
-        for j in range(1, min(k, n - 1) + 1):
-            a = out.narrow(dim, j, n - j)
-            op(a, src.narrow(dim, 0, n - j), out=a)
-            a = out.narrow(dim, 0, n - j)
-            op(a, src.narrow(dim, j, n - j), out=a)
-    return out
-
-
-def dilate(sil: torch.Tensor, pixels: int = 1) -> torch.Tensor:
-    """Dilate silhouettes ``(..., H, W)`` by a ``(2 pixels + 1)`` square: a stride-1 max-pool; keeps the dtype."""
-    return _pool(sil, pixels, maximum=True)
-
-
-def erode(sil: torch.Tensor, pixels: int = 1) -> torch.Tensor:
-    """Erode silhouettes ``(..., H, W)`` by a ``(2 pixels + 1)`` square: a stride-1 min-pool; keeps the dtype.
-
-    Outside the image counts as neither on nor off: a silhouette that touches the border is not eaten from there.
-    """
-    return _pool(sil, pixels, maximum=False)
 
 
 def flip_pixels(sil: torch.Tensor, fraction: float, generator: torch.Generator | None = None) -> torch.Tensor:

@@ -1,11 +1,12 @@
-"""Shape from silhouette: voxel grids, visual-hull carving with kornia, and voxel <-> point-set conversions.
+"""Shape from silhouette: visual-hull carving with kornia on a voxel :class:`~torchhand.observe.grid.Grid`,
+and voxel <-> point-set conversions.
 
-A :class:`Grid` is a regular lattice of voxel centres ``origin + voxel_size * (i, j, k)``. :func:`carve` keeps a
-voxel when its centre projects inside the silhouette in enough cameras. The camera geometry runs through kornia
-(:func:`kornia.geometry.camera.perspective.project_points`, then
-:func:`kornia.geometry.conversions.normalize_pixel_coordinates`) once per rig and grid (cached, see
-:func:`project_grid`); the silhouettes are then read with ``torch.nn.functional.grid_sample`` (nearest,
-``align_corners=True``, kornia's pixel convention) for all cameras of a frame at once.
+:func:`carve` keeps a voxel when its centre projects inside the silhouette in enough cameras. The camera geometry
+runs through kornia (:func:`kornia.geometry.camera.perspective.project_points`, then
+:func:`kornia.geometry.conversions.normalize_pixel_coordinates`) once per rig and grid (:func:`project_grid`;
+hold the result or a :class:`ProjectionCache` to reuse it); the silhouettes are then read with
+``torch.nn.functional.grid_sample`` (nearest, ``align_corners=True``, kornia's pixel convention) for all cameras
+of a frame at once.
 
 Seen and unseen voxels: a camera *sees* a voxel when its centre is in front of the camera (``z > 0``) and its
 nearest pixel centre is a pixel of the image. With ``unseen="carve"`` (the default) a camera that does not see a
@@ -18,10 +19,7 @@ Shapes: ``B`` frames, ``C`` cameras, ``H``/``W`` image, ``X``/``Y``/``Z`` grid, 
 
 from __future__ import annotations
 
-import math
-import warnings
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -38,324 +36,19 @@ from torchhand.errors import (
     check_tensor,
 )
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.render import dilate as _dilate
+from torchhand.observe.grid import Grid, binary_silhouettes, check_min_cameras
+from torchhand.observe.morphology import dilate as dilate_silhouettes
 
 __all__ = [
-    "Grid",
     "GridProjection",
+    "ProjectionCache",
     "project_grid",
-    "clear_projection_cache",
     "carve",
     "occupancy_to_points",
     "points_to_occupancy",
 ]
 
 _OUTSIDE = -4.0  # normalised coordinate of unseen voxels: outside [-1, 1], so grid_sample reads zero there
-
-
-@dataclass
-class Grid:
-    """A regular voxel grid.
-
-    Attributes:
-        origin: world position ``(3,)`` of the centre of voxel ``(0, 0, 0)`` (metres); a sequence becomes a
-            float64 tensor.
-        voxel_size: edge length of a voxel (metres, ``> 0``).
-        shape: number of voxels ``(X, Y, Z)`` along the world ``x``, ``y``, ``z`` axes.
-
-    Voxel ``(i, j, k)`` is centred at ``origin + voxel_size * (i, j, k)`` and spans half a voxel on each side.
-    """
-
-    origin: torch.Tensor
-    voxel_size: float
-    shape: tuple[int, int, int]
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.origin, torch.Tensor):
-            self.origin = torch.as_tensor(self.origin, dtype=torch.float64)
-        self.origin = self.origin.detach()
-        check_tensor(self.origin, "3", "origin")
-        try:
-            vs = float(self.voxel_size)
-        except (TypeError, ValueError):
-            raise TorchhandError(f"voxel_size: expected a positive float, got {self.voxel_size!r}") from None
-        if not (vs > 0 and math.isfinite(vs)):
-            raise TorchhandError(f"voxel_size: expected a positive finite float, got {self.voxel_size!r}")
-        self.voxel_size = vs
-        try:
-            shape = tuple(int(s) for s in self.shape)
-        except (TypeError, ValueError):
-            raise ShapeError(f"shape: expected three positive ints (X, Y, Z), got {self.shape!r}") from None
-        if len(shape) != 3 or any(s < 1 for s in shape):
-            raise ShapeError(f"shape: expected three positive ints (X, Y, Z), got {self.shape!r}")
-        self.shape = shape
-
-    @property
-    def num_voxels(self) -> int:
-        """``X * Y * Z``."""
-        return self.shape[0] * self.shape[1] * self.shape[2]
-
-    def key(self) -> tuple:
-        """A hashable description of the grid (for caches)."""
-        return (tuple(float(v) for v in self.origin.tolist()), self.voxel_size, self.shape)
-
-    def centers(self, dtype: torch.dtype | None = None, device: torch.device | str | None = None) -> torch.Tensor:
-        """Voxel centres ``(X, Y, Z, 3)`` in the world (default dtype/device: the origin's)."""
-        dtype = dtype or self.origin.dtype
-        device = device if device is not None else self.origin.device
-        org = self.origin.to(device=device, dtype=torch.float64)
-        axes = [
-            org[d] + self.voxel_size * torch.arange(n, device=device, dtype=torch.float64)
-            for d, n in enumerate(self.shape)
-        ]
-        return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).to(dtype)
-
-    def bounds(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The outer faces of the grid: ``(lo (3,), hi (3,))`` with ``lo = origin - voxel_size / 2``."""
-        n = torch.tensor(self.shape, dtype=self.origin.dtype, device=self.origin.device)
-        lo = self.origin - self.voxel_size / 2
-        return lo, lo + n * self.voxel_size
-
-    def to_index(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Integer voxel indices ``(..., 3)`` of world points ``(..., 3)`` and whether each is inside ``(...)``."""
-        org = self.origin.to(device=points.device, dtype=torch.float64)
-        idx = torch.round((points.to(torch.float64) - org) / self.voxel_size).long()
-        size = torch.tensor(self.shape, device=points.device)
-        inside = ((idx >= 0) & (idx < size)).all(-1)
-        return idx, inside
-
-    # ------------------------------------------------------------------------------------------ builders
-    @classmethod
-    def from_box(
-        cls,
-        lo: torch.Tensor | Sequence[float],
-        hi: torch.Tensor | Sequence[float],
-        voxel_size: float,
-        shape: Sequence[int] | None = None,
-        dtype: torch.dtype | None = None,
-    ) -> Grid:
-        """The grid of ``voxel_size`` voxels centred on the box ``[lo, hi]`` that covers it.
-
-        With ``shape`` given, the grid has that shape (centred on the box) whether or not it covers the box. The
-        origin (on the CPU) takes ``dtype``, by default ``lo``'s if it is a floating tensor, else float64.
-        """
-        if dtype is None:
-            floating = isinstance(lo, torch.Tensor) and torch.is_floating_point(lo)
-            dtype = lo.dtype if floating else torch.float64
-        lo = torch.as_tensor(lo, dtype=torch.float64).detach().cpu().reshape(-1)
-        hi = torch.as_tensor(hi, dtype=torch.float64).detach().cpu().reshape(-1)
-        check_tensor(lo, "3", "lo")
-        check_tensor(hi, "3", "hi")
-        if bool((hi < lo).any()):
-            raise TorchhandError(f"box: expected lo <= hi, got lo={lo.tolist()} hi={hi.tolist()}")
-        if not (float(voxel_size) > 0):
-            raise TorchhandError(f"voxel_size: expected > 0, got {voxel_size!r}")
-        vs = float(voxel_size)
-        if shape is None:
-            n = torch.clamp(torch.ceil((hi - lo) / vs - 1e-9), min=1).long()
-        else:
-            n = torch.tensor([int(s) for s in shape])
-            if n.shape != (3,) or bool((n < 1).any()):
-                raise ShapeError(f"shape: expected three positive ints (X, Y, Z), got {shape!r}")
-        center = (lo + hi) / 2
-        origin = center - (n.to(torch.float64) - 1) / 2 * vs
-        return cls(origin.to(dtype), vs, tuple(int(s) for s in n.tolist()))
-
-    @classmethod
-    def around_points(
-        cls,
-        points: torch.Tensor,
-        voxel_size: float,
-        margin: float = 0.02,
-        mask: torch.Tensor | None = None,
-        shape: Sequence[int] | None = None,
-    ) -> Grid:
-        """A grid around points (e.g. a pose estimate's keypoints) that follows the hand.
-
-        Args:
-            points: ``(N, 3)`` or ``(B, N, 3)`` world points; the grid covers all valid points of all frames.
-            voxel_size: voxel edge (metres).
-            margin: added on every side of the points' bounding box (metres, ``>= 0``).
-            mask: optional ``(N,)`` or ``(B, N)`` bool, the valid points.
-            shape: optional fixed ``(X, Y, Z)`` (centred on the box; covers it only if large enough).
-
-        Raises:
-            ObservationError: no valid point.
-        """
-        check_tensor(points, "... N 3", "points")
-        if points.dim() not in (2, 3):
-            raise ShapeError(f"points: expected shape (N, 3) or (B, N, 3), got {tuple(points.shape)}")
-        if mask is not None:
-            if mask.shape != points.shape[:-1]:
-                raise ShapeError(f"mask: expected shape {tuple(points.shape[:-1])}, got {tuple(mask.shape)}")
-            if mask.dtype != torch.bool:
-                raise DTypeError(f"mask: expected a bool tensor, got {mask.dtype}")
-            pts = points[mask]
-        else:
-            pts = points.reshape(-1, 3)
-        if pts.shape[0] == 0:
-            raise ObservationError("around_points: no valid point to build a grid around")
-        if margin < 0:
-            raise TorchhandError(f"margin: expected >= 0, got {margin!r}")
-        lo = pts.amin(0).detach().to("cpu", torch.float64) - margin
-        hi = pts.amax(0).detach().to("cpu", torch.float64) + margin
-        return cls.from_box(lo, hi, voxel_size, shape=shape, dtype=points.dtype)
-
-    @classmethod
-    def from_silhouettes(
-        cls,
-        silhouettes: torch.Tensor,
-        cameras: Cameras,
-        voxel_size: float,
-        coarse: int = 32,
-        margin: float | None = None,
-        box: tuple[torch.Tensor, torch.Tensor] | None = None,
-        min_cameras: int | None = None,
-    ) -> Grid:
-        """A grid around the intersection of the silhouettes' viewing cones (the visual hull's bounding box).
-
-        Two coarse passes of ``coarse^3`` voxels, each keeping a voxel whose projected box (the bounding
-        rectangle of its 8 projected corners) touches a silhouette pixel in at least ``min_cameras`` cameras
-        (default all): the first over ``box``, the second over the first pass's kept voxels. This test is
-        conservative, so the box found contains the hull that :func:`carve` finds with its defaults
-        (``dilate=0``, ``unseen="carve"``, the same ``min_cameras``); ``margin`` (default two voxels, which also
-        absorbs a small ``dilate``) is then added on every side.
-
-        Args:
-            silhouettes: ``(C, H, W)`` bool/uint8/float silhouettes of one frame.
-            cameras: the rig (``C`` cameras, image size ``(H, W)``).
-            voxel_size: voxel edge of the returned grid (metres).
-            coarse: voxels per axis of the coarse passes.
-            margin: metres added around the hull's box (default ``2 * voxel_size``).
-            box: ``(lo (3,), hi (3,))`` to search in. Default: a cube centred on the point nearest to all optical
-                axes, of half-side the largest camera distance to it; it is doubled (twice at most) while the
-                kept voxels touch its boundary.
-            min_cameras: cameras that must agree (default all ``C``).
-
-        Raises:
-            ObservationError: empty hull, or a single camera without ``box`` (its cone is unbounded).
-        """
-        C = cameras.num_cameras
-        sil = _binary_silhouettes(silhouettes[None] if silhouettes.dim() == 3 else silhouettes, cameras)
-        if sil.shape[0] != 1:
-            raise ShapeError(f"silhouettes: expected shape (C, H, W) of one frame, got {tuple(silhouettes.shape)}")
-        sil = sil[0]
-        m = _check_min_cameras(min_cameras, C)
-        coarse = int(coarse)
-        if coarse < 2:
-            raise TorchhandError(f"coarse: expected an int >= 2, got {coarse!r}")
-        margin = 2 * float(voxel_size) if margin is None else float(margin)
-        cams = cameras.to(dtype=torch.float64)
-        integral = F.pad(sil.to(torch.int32).cumsum(-1).cumsum(-2), (1, 0, 1, 0))  # (C, H+1, W+1)
-        if box is None:
-            if C < 2:
-                raise ObservationError("from_silhouettes: one camera's viewing cone is unbounded; pass box=(lo, hi)")
-            center = _nearest_point_to_axes(cams)
-            half = float((cams.centers() - center).norm(dim=-1).max())
-            lo, hi = center - half, center + half
-            grow = 2
-        else:
-            lo = torch.as_tensor(box[0], dtype=torch.float64, device=cams.device).reshape(3)
-            hi = torch.as_tensor(box[1], dtype=torch.float64, device=cams.device).reshape(3)
-            grow = 0
-        while True:
-            keep = _conservative_keep(integral, cams, lo, hi, coarse, m)
-            if not bool(keep.any()):
-                raise ObservationError(
-                    f"from_silhouettes: empty hull (no region projects into the silhouettes of {m} of {C} cameras)"
-                )
-            touches = bool(
-                keep[0].any()
-                | keep[-1].any()
-                | keep[:, 0].any()
-                | keep[:, -1].any()
-                | keep[:, :, 0].any()
-                | keep[:, :, -1].any()
-            )
-            if not touches:
-                break
-            if grow == 0:
-                if box is None:
-                    warnings.warn("from_silhouettes: the hull reaches the search box; it may be cut off", stacklevel=2)
-                break
-            c, h = (lo + hi) / 2, (hi - lo)
-            lo, hi = c - h, c + h
-            grow -= 1
-        lo, hi = _kept_bounds(keep, lo, hi)
-        keep = _conservative_keep(integral, cams, lo, hi, coarse, m)
-        if bool(keep.any()):
-            lo, hi = _kept_bounds(keep, lo, hi)
-        return cls.from_box(lo.cpu() - margin, hi.cpu() + margin, voxel_size, dtype=cameras.dtype)
-
-
-def _nearest_point_to_axes(cams: Cameras) -> torch.Tensor:
-    """Least-squares point nearest to all optical axes ``(3,)`` (the centroid of the centres if ill-posed)."""
-    c = cams.centers()
-    d = cams.view_directions()
-    eye = torch.eye(3, dtype=c.dtype, device=c.device)
-    P = eye - d[:, :, None] * d[:, None, :]  # projectors orthogonal to each axis
-    A = P.sum(0)
-    b = (P @ c[..., None]).sum(0)[:, 0]
-    evals = torch.linalg.eigvalsh(A)
-    if float(evals[0]) < 1e-3 * float(evals[-1]):
-        return c.mean(0)
-    return torch.linalg.solve(A, b)
-
-
-def _conservative_keep(
-    integral: torch.Tensor, cams: Cameras, lo: torch.Tensor, hi: torch.Tensor, n: int, m: int
-) -> torch.Tensor:
-    """``(n, n, n)`` bool: voxels of ``[lo, hi]`` whose projected bounding rectangle touches a silhouette pixel
-    in at least ``m`` cameras (a voxel straddling a camera's plane counts as touching there)."""
-    C = cams.num_cameras
-    H, W = cams.image_size
-    steps = torch.linspace(0, 1, n + 1, dtype=torch.float64, device=lo.device)
-    axes = [lo[d] + (hi[d] - lo[d]) * steps for d in range(3)]
-    verts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    uv, z = cams.project(verts)  # (C, V, 2), (C, V)
-    uv = uv.to(torch.float32).reshape(C, n + 1, n + 1, n + 1, 2)
-    z = z.to(torch.float32).reshape(C, n + 1, n + 1, n + 1)
-
-    def reduce(x: torch.Tensor, op) -> torch.Tensor:
-        # over the 8 corners of each voxel, one axis at a time
-        x = op(x[:, :-1], x[:, 1:])
-        x = op(x[:, :, :-1], x[:, :, 1:])
-        return op(x[:, :, :, :-1], x[:, :, :, 1:])
-
-    umin, umax = reduce(uv[..., 0], torch.minimum), reduce(uv[..., 0], torch.maximum)
-    vmin, vmax = reduce(uv[..., 1], torch.minimum), reduce(uv[..., 1], torch.maximum)
-    zmin, zmax = reduce(z, torch.minimum), reduce(z, torch.maximum)
-    straddle = (zmin <= 0) & (zmax > 0)
-    front = zmin > 0
-    p0 = torch.where(straddle, 0, torch.ceil(umin - 0.5)).clamp(-1, W).long()
-    p1 = torch.where(straddle, W - 1, torch.floor(umax + 0.5)).clamp(-1, W).long()
-    q0 = torch.where(straddle, 0, torch.ceil(vmin - 0.5)).clamp(-1, H).long()
-    q1 = torch.where(straddle, H - 1, torch.floor(vmax + 0.5)).clamp(-1, H).long()
-    p0c, p1c = p0.clamp(0, W - 1), p1.clamp(0, W - 1)
-    q0c, q1c = q0.clamp(0, H - 1), q1.clamp(0, H - 1)
-    nonempty = (p0 <= p1) & (q0 <= q1) & (p1 >= 0) & (p0 <= W - 1) & (q1 >= 0) & (q0 <= H - 1)
-    flat = integral.reshape(C, -1)
-    stride = W + 1
-
-    def at(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-        return torch.gather(flat, 1, (q * stride + p).reshape(C, -1)).reshape(q.shape)
-
-    count = at(q1c + 1, p1c + 1) - at(q0c, p1c + 1) - at(q1c + 1, p0c) + at(q0c, p0c)
-    hit = (count > 0) & nonempty & (front | straddle)
-    return hit.sum(0) >= m
-
-
-def _kept_bounds(keep: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """World box ``(lo, hi)`` of the kept voxels of an ``(n, n, n)`` mask over ``[lo, hi]``."""
-    n = keep.shape[0]
-    step = (hi - lo) / n
-    new_lo, new_hi = lo.clone(), hi.clone()
-    for d in range(3):
-        other = tuple(e for e in range(3) if e != d)
-        idx = torch.nonzero(keep.any(dim=other)).flatten()
-        new_lo[d] = lo[d] + step[d] * int(idx.min())
-        new_hi[d] = lo[d] + step[d] * (int(idx.max()) + 1)
-    return new_lo, new_hi
 
 
 # ------------------------------------------------------------------------------------------------ projection
@@ -383,16 +76,8 @@ class GridProjection:
     max_seen: int
 
 
-_CACHE: OrderedDict[tuple, GridProjection] = OrderedDict()
-_CACHE_SIZE = 4
-
-
-def clear_projection_cache() -> None:
-    """Forget the cached grid projections of :func:`project_grid`."""
-    _CACHE.clear()
-
-
 def _rig_key(cameras: Cameras) -> tuple:
+    """A hashable description of a rig's values, dtype and device."""
     return (
         tuple(cameras.K.detach().flatten().tolist()),
         tuple(cameras.T_cam_world.detach().flatten().tolist()),
@@ -402,18 +87,48 @@ def _rig_key(cameras: Cameras) -> tuple:
     )
 
 
-def project_grid(cameras: Cameras, grid: Grid, cache: bool = True) -> GridProjection:
+class ProjectionCache:
+    """The projections of the last ``size`` rig/grid pairs, keyed by their values: hold one where the same rig
+    and grid are carved again and again (a fixed rig, frame after frame), and pass it to :func:`carve`.
+
+    It lives with its owner (no module-global state): two trackers never share or evict each other's entries.
+    """
+
+    def __init__(self, size: int = 4):
+        if int(size) != size or size < 1:
+            raise TorchhandError(f"ProjectionCache: size must be an int >= 1, got {size!r}")
+        self.size = int(size)
+        self._entries: OrderedDict[tuple, GridProjection] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def get(self, cameras: Cameras, grid: Grid) -> GridProjection:
+        """The projection of ``grid`` into ``cameras``: from the cache, or computed and stored."""
+        key = (_rig_key(cameras), grid.key())
+        proj = self._entries.get(key)
+        if proj is None:
+            proj = project_grid(cameras, grid)
+            self._entries[key] = proj
+            while len(self._entries) > self.size:
+                self._entries.popitem(last=False)
+        else:
+            self._entries.move_to_end(key)
+        return proj
+
+    def clear(self) -> None:
+        """Forget every stored projection."""
+        self._entries.clear()
+
+
+def project_grid(cameras: Cameras, grid: Grid) -> GridProjection:
     """Project the voxel centres of ``grid`` into every camera, with kornia, in the rig's dtype and device.
 
     The camera-frame centres are built from the grid's three axes (no ``(C, X*Y*Z, 3)`` matmul), projected with
     :func:`kornia.geometry.camera.perspective.project_points` and normalised with
-    :func:`kornia.geometry.conversions.normalize_pixel_coordinates`. Results are cached (the last four rig/grid
-    pairs, keyed by their values); pass ``cache=False`` to bypass, :func:`clear_projection_cache` to empty.
+    :func:`kornia.geometry.conversions.normalize_pixel_coordinates`. Computed on every call: keep the result, or a
+    :class:`ProjectionCache`, to carve many frames of one rig and grid.
     """
-    key = (_rig_key(cameras), grid.key()) if cache else None
-    if key is not None and key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key]
     dtype, device = cameras.dtype, cameras.device
     C = cameras.num_cameras
     H, W = cameras.image_size
@@ -445,38 +160,10 @@ def project_grid(cameras: Cameras, grid: Grid, cache: bool = True) -> GridProjec
         blind=torch.nonzero(~seen.any(1)).flatten().tolist(),
         max_seen=int(seen_count.max()),
     )
-    if key is not None:
-        _CACHE[key] = proj
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
     return proj
 
 
 # ---------------------------------------------------------------------------------------------------- carving
-def _binary_silhouettes(silhouettes: torch.Tensor, cameras: Cameras) -> torch.Tensor:
-    """Check ``(B, C, H, W)`` silhouettes against the rig and return them as bool."""
-    C = cameras.num_cameras
-    H, W = cameras.image_size
-    check_shape(silhouettes, f"B {C} {H} {W}", "silhouettes")
-    if silhouettes.device != cameras.device:
-        raise TorchhandError(f"silhouettes on {silhouettes.device}, cameras on {cameras.device}")
-    if silhouettes.dtype == torch.bool:
-        return silhouettes
-    if torch.is_floating_point(silhouettes):
-        return silhouettes > 0.5
-    if silhouettes.dtype == torch.uint8:
-        return silhouettes != 0
-    raise DTypeError(f"silhouettes: expected bool, uint8 or floating dtype, got {silhouettes.dtype}")
-
-
-def _check_min_cameras(min_cameras: int | None, C: int) -> int:
-    if min_cameras is None:
-        return C
-    if int(min_cameras) != min_cameras or not 1 <= min_cameras <= C:
-        raise TorchhandError(f"min_cameras: expected an int in [1, {C}], got {min_cameras!r}")
-    return int(min_cameras)
-
-
 def carve(
     silhouettes: torch.Tensor,
     cameras: Cameras,
@@ -485,7 +172,7 @@ def carve(
     dilate: int = 0,
     unseen: str = "carve",
     allow_empty: bool = False,
-    projection: GridProjection | None = None,
+    projection: GridProjection | ProjectionCache | None = None,
 ) -> torch.Tensor:
     """Visual hull of silhouettes on a voxel grid.
 
@@ -500,7 +187,8 @@ def carve(
         unseen: ``"carve"`` (default): a camera that does not see a voxel counts as "outside"; ``"ignore"``: it
             abstains and counts as agreeing, but a voxel needs at least one camera that sees it inside.
         allow_empty: return empty frames instead of raising.
-        projection: a precomputed :func:`project_grid` (default: computed or taken from the cache).
+        projection: a precomputed :func:`project_grid`, or a :class:`ProjectionCache` to take it from
+            (default: computed for this call).
 
     Returns:
         occupancy ``(B, X, Y, Z)`` bool on the rig's device.
@@ -510,15 +198,20 @@ def carve(
         ObservationError: a camera that sees no voxel of the grid; a grid that no ``min_cameras`` cameras see
             together (``unseen="carve"``); an empty hull for some frames (naming them) unless ``allow_empty``.
     """
-    sil = _binary_silhouettes(silhouettes, cameras)
+    sil = binary_silhouettes(silhouettes, cameras)
     B = sil.shape[0]
     C = cameras.num_cameras
-    m = _check_min_cameras(min_cameras, C)
+    m = check_min_cameras(min_cameras, C)
     if unseen not in ("carve", "ignore"):
         raise TorchhandError(f"unseen: expected 'carve' or 'ignore', got {unseen!r}")
     if int(dilate) != dilate or dilate < 0:
         raise TorchhandError(f"dilate: expected an int >= 0, got {dilate!r}")
-    proj = project_grid(cameras, grid) if projection is None else projection
+    if projection is None:
+        proj = project_grid(cameras, grid)
+    elif isinstance(projection, ProjectionCache):
+        proj = projection.get(cameras, grid)
+    else:
+        proj = projection
     if proj.grid_shape != grid.shape or proj.coords.shape[0] != C or proj.image_size != cameras.image_size:
         raise ShapeError(
             f"projection: made for {proj.coords.shape[0]} cameras of {proj.image_size} and grid {proj.grid_shape}, "
@@ -534,7 +227,7 @@ def carve(
                 f"lower min_cameras, move the grid (bounds {_fmt_bounds(grid)}) or use unseen='ignore'"
             )
     if dilate:
-        sil = _dilate(sil, int(dilate))
+        sil = dilate_silhouettes(sil, int(dilate))
     dtype = proj.coords.dtype
     N = grid.num_voxels
     occ = torch.empty(B, N, dtype=torch.bool, device=sil.device)
