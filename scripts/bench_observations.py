@@ -32,8 +32,9 @@ import torch
 
 import torchhand
 from torchhand.observe.cameras import default_rig
+from torchhand.observe.grid import Grid
 from torchhand.observe.render import render_silhouettes
-from torchhand.observe.sfs import Grid, carve, clear_projection_cache, project_grid
+from torchhand.observe.sfs import carve, project_grid
 
 
 def hand_layout(batch: int, seed: int = 0, dtype: torch.dtype = torch.float32):
@@ -127,15 +128,14 @@ def main(argv: list[str] | None = None) -> dict:
         )
 
     calibration_before = _calibration_ms(device)
-    clear_projection_cache()
-    record("project_grid", 1, partial(project_grid, cams, grid, cache=False))
+    record("project_grid", 1, partial(project_grid, cams, grid))
     for b in args.batch:
         start, end, radius = (x.to(device) for x in hand_layout(b))
         record("render", b, partial(render_silhouettes, start, end, radius, cams))
         sil = render_silhouettes(start, end, radius, cams)
-        project_grid(cams, grid)  # fill the cache: the steady state of a fixed rig and grid
+        proj = project_grid(cams, grid)  # projected once: the steady state of a fixed rig and grid
         for dil in (0, 1):
-            record(f"carve(dilate={dil})", b, partial(carve, sil, cams, grid, dilate=dil))
+            record(f"carve(dilate={dil})", b, partial(carve, sil, cams, grid, dilate=dil, projection=proj))
 
     info = {
         "machine": platform.platform(),

@@ -45,7 +45,8 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import SEGMENT_NAMES
 from torchhand.observe.cameras import default_rig
 from torchhand.observe.render import render_silhouettes
-from torchhand.observe.sfs import Grid, carve, project_grid
+from torchhand.observe.grid import Grid
+from torchhand.observe.sfs import carve, project_grid
 from torchhand.observe.voxels import fill_cylinders
 
 __all__ = [
@@ -294,11 +295,11 @@ def bench_carving(
     rig = default_rig(cameras, resolution=resolution, device=dev)
     sil = render_silhouettes(start, end, radius, rig)
     g = Grid.from_box([-0.125] * 3, [0.125] * 3, 0.25 / grid)
-    project_grid(rig, g)  # fill the cache: the steady state of a fixed rig and grid
+    proj = project_grid(rig, g)  # projected once: the steady state of a fixed rig and grid
     rows = []
     for b in batches:
         sils = sil.repeat(b, 1, 1, 1)
-        occ, t = _timed(lambda sils=sils: carve(sils, rig, g, dilate=1), dev, cfg)
+        occ, t = _timed(lambda sils=sils: carve(sils, rig, g, dilate=1, projection=proj), dev, cfg)
         occupied = occ.flatten(1).sum(1).float().mean().item()
         rows.append({"grid": grid, "voxels_per_frame": g.num_voxels, "occupied_per_frame": occupied, "batch": b}
                     | _per_frame(t, b))  # fmt: skip

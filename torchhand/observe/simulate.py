@@ -14,9 +14,10 @@ from tqdm.auto import tqdm
 from torchhand.data.io import Sequence
 from torchhand.errors import ObservationError, TorchhandError
 from torchhand.hand.model import HandModel
-from torchhand.observe import render, voxels
+from torchhand.observe import morphology, render, voxels
 from torchhand.observe.cameras import Cameras, check_visibility, default_rig
-from torchhand.observe.sfs import Grid, carve, occupancy_to_points
+from torchhand.observe.grid import Grid
+from torchhand.observe.sfs import ProjectionCache, carve, occupancy_to_points
 
 __all__ = [
     "SimulationConfig",
@@ -124,9 +125,9 @@ def render_sequence(
         out.append(render.render_silhouettes(start[i : i + chunk], end[i : i + chunk], radius, cams))
     sil = torch.cat(out)
     if config.erode:
-        sil = render.erode(sil, config.erode)
+        sil = morphology.erode(sil, config.erode)
     if config.dilate:
-        sil = render.dilate(sil, config.dilate)
+        sil = morphology.dilate(sil, config.dilate)
     if config.flip > 0:
         sil = render.flip_pixels(sil, config.flip, generator=g)
     if config.missing_camera is not None:
@@ -156,8 +157,9 @@ def visual_hull(
         hi = b if hi is None else torch.maximum(hi, b)
     grid = Grid.from_box(lo, hi, voxel_size)
     pts, masks = [], []
+    projections = ProjectionCache(1)  # one grid for the whole sequence: projected once
     for i in tqdm(range(0, T, chunk), desc="carving", disable=not progress, leave=False):
-        occ = carve(silhouettes[i : i + chunk], cameras, grid, min_cameras=min_cameras, dilate=dilate)
+        occ = carve(silhouettes[i : i + chunk], cameras, grid, min_cameras, dilate, projection=projections)
         p, m = occupancy_to_points(occ, grid)
         pts.append(p)
         masks.append(m)
