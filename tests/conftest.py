@@ -2,8 +2,19 @@ import pytest
 import torch
 
 from torchhand.hand.model import HandModel
+from torchhand.layout import PALM_R, PALM_T
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``gpu`` need CUDA: skipped, with the reason, where torch sees none."""
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs CUDA (marked gpu)")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(params=DEVICES)
@@ -30,6 +41,6 @@ def random_poses(model, n, seed=0, rot=1.0, trans=0.1):
     """In-limit joint angles, random palm placement; built on CPU, then moved."""
     g = torch.Generator().manual_seed(seed)
     pose = model.random_pose(n, generator=g).cpu()
-    pose[:, :3] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * trans
-    pose[:, 3:6] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * rot
+    pose[:, PALM_T] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * trans
+    pose[:, PALM_R] = torch.randn(n, 3, generator=g, dtype=torch.float64).to(pose.dtype) * rot
     return pose.to(model.device)

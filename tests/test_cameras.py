@@ -230,7 +230,7 @@ def test_check_visibility_passes_and_names_failing_camera():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
 def test_project_on_cuda_matches_cpu():
     cams = _random_rig(3, dtype=torch.float32)
     pts = torch.randn(20, 3) * 0.1

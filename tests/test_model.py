@@ -135,7 +135,7 @@ def test_bad_input(model32):
     assert issubclass(DeviceError, ValueError) and issubclass(ModelError, TorchhandError)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
 def test_mismatched_device(model32):
     with pytest.raises(DeviceError):
         model32.keypoints(torch.zeros(27, device="cuda"))

@@ -240,7 +240,7 @@ def test_drop_camera():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
 def test_render_cuda_matches_cpu():
     cams = _rig(3, 48)
     s, e, r = _layout(2, 5, seed=9)

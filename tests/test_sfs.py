@@ -284,7 +284,7 @@ def test_round_trip_through_carve(sphere_scene):
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
 def test_carve_cuda_matches_cpu(sphere_scene):
     cams, center, sil, grid = sphere_scene
     cpu = carve(sil, cams, grid, dilate=1)

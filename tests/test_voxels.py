@@ -318,7 +318,7 @@ def test_count_error_shrinks_with_voxel_size():
 
 
 @pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
 def test_fill_cuda_matches_cpu():
     g = torch.Generator().manual_seed(7)
     s, e, r = hand_cylinders(4, g, torch.float64)
