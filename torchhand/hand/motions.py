@@ -12,7 +12,7 @@ rounding of the model's dtype.
 * :func:`named_pose` / :func:`static`: ``"open"``, ``"fist"``, ``"pinch"``, ``"point"``, once or repeated.
 * :func:`from_array`: a user-supplied ``(T, 27)`` array checked, converted and clamped into the limits.
 
-Joint index tables (indices into the 27-vector, ``6 +`` the index in :data:`torchhand.hand.shape.JOINT_NAMES`):
+Joint index tables (indices into the 27-vector, ``NUM_PALM +`` the index in :data:`torchhand.layout.JOINT_NAMES`):
 :data:`DIGIT_JOINTS`, :data:`FLEXION_JOINTS` and :data:`ABDUCTION_JOINTS`, each keyed by digit name
 (:data:`torchhand.hand.shape.DIGITS`: thumb, index, middle, ring, little). They are plain lists, to index tensors
 with (``pose[:, FLEXION_JOINTS["index"]]``); treat them as read-only.
@@ -28,7 +28,7 @@ import torch
 
 from torchhand import so3
 from torchhand.errors import DeviceError, DTypeError, ShapeError, TorchhandError, check_finite, check_tensor
-from torchhand.layout import DIGITS, JOINT_NAMES
+from torchhand.layout import DIGITS, JOINT_NAMES, JOINTS, NUM_PALM, NUM_PARAMS, PALM, PALM_R, PALM_T
 
 __all__ = [
     "DIGIT_JOINTS",
@@ -47,11 +47,11 @@ _FLEXION_SUFFIXES = ("_flex", "_pip", "_dip", "_ip")
 
 #: Digit name -> indices into the 27-vector of all its joints.
 DIGIT_JOINTS: dict[str, list[int]] = {
-    d: [6 + i for i, n in enumerate(JOINT_NAMES) if n.startswith(d + "_")] for d in DIGITS
+    d: [NUM_PALM + i for i, n in enumerate(JOINT_NAMES) if n.startswith(d + "_")] for d in DIGITS
 }
 #: Digit name -> indices of its flexion joints: thumb CMC flex, MCP flex, IP; finger MCP flex, PIP, DIP.
 FLEXION_JOINTS: dict[str, list[int]] = {
-    d: [j for j in DIGIT_JOINTS[d] if JOINT_NAMES[j - 6].endswith(_FLEXION_SUFFIXES)] for d in DIGITS
+    d: [j for j in DIGIT_JOINTS[d] if JOINT_NAMES[j - NUM_PALM].endswith(_FLEXION_SUFFIXES)] for d in DIGITS
 }
 #: Digit name -> indices of its abduction joints: thumb CMC and MCP abduction; finger MCP abduction.
 ABDUCTION_JOINTS: dict[str, list[int]] = {d: [j for j in DIGIT_JOINTS[d] if j not in FLEXION_JOINTS[d]] for d in DIGITS}
@@ -139,7 +139,7 @@ def _as_tensor(x, name: str) -> torch.Tensor:
 def _palm(palm) -> torch.Tensor:
     """The palm placement ``(6,)`` as float64 on the CPU (``None``: the origin, unrotated)."""
     if palm is None:
-        return torch.zeros(6, dtype=torch.float64)
+        return torch.zeros(NUM_PALM, dtype=torch.float64)
     p = _as_tensor(palm, "palm")
     check_tensor(p, "6", "palm")
     return p.detach().to("cpu", torch.float64)
@@ -184,7 +184,7 @@ def _wave_targets(model, amplitude: float) -> torch.Tensor:
         for j in FLEXION_JOINTS[d]:
             name = JOINT_NAMES[j - 6]
             if name.endswith("_dip"):
-                pip = 6 + JOINT_NAMES.index(f"{d}_pip")
+                pip = NUM_PALM + JOINT_NAMES.index(f"{d}_pip")
                 targets[i, j] = _DIP_PER_PIP * amplitude * _WAVE_FRACTIONS["pip"] * upper[pip]
             else:
                 key = name if name in _WAVE_FRACTIONS else name.split("_", 1)[1]
@@ -221,7 +221,7 @@ def wave(model, frames: int = 50, palm=None, amplitude: float = 0.8) -> torch.Te
     digit = wave_moving_digit(T)
     s = torch.sin(math.pi * _wave_phase(T)) ** 2  # (T,)
     poses = rest + s[:, None] * (targets[digit] - rest)
-    poses[:, :6] = base
+    poses[:, PALM] = base
     return _finish(model, poses)
 
 
@@ -280,7 +280,7 @@ def random_motion(
     lower, upper, _ = _limits64(model)
 
     K = 3
-    u = torch.rand(27, K, 3, generator=generator, dtype=torch.float64)
+    u = torch.rand(NUM_PARAMS, K, 3, generator=generator, dtype=torch.float64)
     weights = 0.25 + u[..., 0]
     weights = weights / weights.sum(-1, keepdim=True)  # (27, K)
     freqs = (0.5 + 0.5 * u[..., 1]) / smoothness  # cycles per frame
@@ -288,14 +288,14 @@ def random_motion(
     t = torch.arange(T, dtype=torch.float64)[:, None, None]
     f = (weights * torch.sin(2.0 * math.pi * freqs * t + phases)).sum(-1)  # (T, 27) in [-1, 1]
 
-    lo, hi = lower[6:], upper[6:]
+    lo, hi = lower[JOINTS], upper[JOINTS]
     mid = 0.5 * (lo + hi)
     half = (0.5 * (hi - lo) - margin).clamp(min=0.0)
-    poses = torch.empty(T, 27, dtype=torch.float64)
-    poses[:, 6:] = mid + half * f[:, 6:]
-    poses[:, :3] = base[:3] + palm_translation * f[:, :3]
-    R = so3.exp(base[3:6]) @ so3.exp(palm_rotation * f[:, 3:6])
-    poses[:, 3:6] = so3.log(R)
+    poses = torch.empty(T, NUM_PARAMS, dtype=torch.float64)
+    poses[:, JOINTS] = mid + half * f[:, JOINTS]
+    poses[:, PALM_T] = base[PALM_T] + palm_translation * f[:, PALM_T]
+    R = so3.exp(base[PALM_R]) @ so3.exp(palm_rotation * f[:, PALM_R])
+    poses[:, PALM_R] = so3.log(R)
     return _finish(model, poses)
 
 
@@ -321,15 +321,15 @@ def named_pose(model, name: str, palm=None) -> torch.Tensor:
         raise TorchhandError(f"named pose: expected one of {NAMED_POSES}, got {name!r}")
     _, _, pose = _limits64(model)
     for joint, angle in _NAMED_ANGLES[name].items():
-        pose[6 + JOINT_NAMES.index(joint)] = angle
-    pose[:6] = _palm(palm)
+        pose[NUM_PALM + JOINT_NAMES.index(joint)] = angle
+    pose[PALM] = _palm(palm)
     return _finish(model, pose)
 
 
 def static(model, name: str, frames: int, palm=None) -> torch.Tensor:
     """The named pose :func:`named_pose` repeated over ``frames`` frames: ``(T, 27)``."""
     T = _frames(frames)
-    return named_pose(model, name, palm).expand(T, 27).clone()
+    return named_pose(model, name, palm).expand(T, NUM_PARAMS).clone()
 
 
 # ---------------------------------------------------------------------------------------------- arrays

@@ -22,7 +22,7 @@ import numpy as np
 
 from torchhand.atomic import atomic_write_text
 from torchhand.errors import ModelError, ShapeError
-from torchhand.layout import DIGITS, PHALANGES
+from torchhand.layout import DIGITS, KEYPOINT_NAMES, NUM_KEYPOINTS, PHALANGES
 
 __all__ = ["HandShape", "joint_limits_deg", "rpy_to_matrix"]
 
@@ -217,7 +217,7 @@ class HandShape:
         roll about its own axis, which straight-finger keypoints do not determine, is the default's.
         """
         k = np.asarray(keypoints.detach().cpu() if hasattr(keypoints, "detach") else keypoints, dtype=float)
-        if k.shape != (21, 3):
+        if k.shape != (NUM_KEYPOINTS, 3):
             raise ShapeError(f"HandShape.from_keypoints: expected keypoints of shape (21, 3), got {k.shape}")
         if not np.isfinite(k).all():
             raise ModelError("HandShape.from_keypoints: keypoints hold NaN or inf")
@@ -225,12 +225,14 @@ class HandShape:
             raise ModelError(f"HandShape.from_keypoints: side must be 'right' or 'left', got {side!r}")
         if side == "left":  # mirror into a right hand, then proceed
             k = k * np.array([-1.0, 1.0, 1.0])
-        wrist, knuckle_mid = k[0], 0.5 * (k[9] + k[13])
+        kp = {n: i for i, n in enumerate(KEYPOINT_NAMES)}
+        index_mcp, little_mcp = kp["index_mcp"], kp["little_mcp"]
+        wrist, knuckle_mid = k[kp["wrist"]], 0.5 * (k[kp["middle_mcp"]] + k[kp["ring_mcp"]])
         y = knuckle_mid - wrist
         if np.linalg.norm(y) < 1e-6:
             raise ModelError("HandShape.from_keypoints: the wrist coincides with the knuckles")
         y /= np.linalg.norm(y)
-        x = k[17] - k[5]
+        x = k[little_mcp] - k[index_mcp]
         x -= y * (x @ y)
         if np.linalg.norm(x) < 1e-6:
             raise ModelError("HandShape.from_keypoints: index and little knuckles coincide along the palm axis")
@@ -239,7 +241,7 @@ class HandShape:
         R = np.stack([x, y, z], axis=1)  # palm frame axes as columns, in the input frame
         origin = 0.5 * (wrist + knuckle_mid)
         q = (k - origin) @ R  # keypoints in the palm frame
-        chains = [[1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12], [13, 14, 15, 16], [17, 18, 19, 20]]
+        chains = [[kp[n] for n in KEYPOINT_NAMES if n.startswith(d + "_")] for d in DIGITS]  # base to tip
         lengths = [[float(np.linalg.norm(q[c[i + 1]] - q[c[i]])) for i in range(3)] for c in chains]
         default = cls()
         if radii is None:
@@ -249,7 +251,9 @@ class HandShape:
         d = q[2] - q[1]
         d /= np.linalg.norm(d)
         R_thumb = _rotation_between(R0[:, 1], d) @ R0
-        palm_scale = np.linalg.norm(q[17] - q[5]) / np.linalg.norm(np.subtract(default.bases[4], default.bases[1]))
+        palm_scale = np.linalg.norm(q[little_mcp] - q[index_mcp]) / np.linalg.norm(
+            np.subtract(default.bases[4], default.bases[1])
+        )
         return cls(
             lengths=tuple(_vec(r) for r in lengths),
             radii=tuple(_vec(r) for r in radii),
