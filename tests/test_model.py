@@ -160,3 +160,62 @@ def test_to_moves_everything(model32):
     m = HandModel().to(torch.float64)
     assert m.chain.dtype == torch.float64 and m.lower.dtype == torch.float64
     assert torch.allclose(m.keypoints(m.rest_pose()).float(), model32.keypoints(model32.rest_pose()), atol=1e-6)
+
+
+def test_forward_returns_the_state_with_leading_dims(model64):
+    p = random_poses(model64, 6, seed=3).reshape(2, 3, 27)
+    st = model64(p, jacobians="all")
+    flat = model64.state(p.reshape(6, 27), jacobians="all")
+    assert st.keypoints.shape == (2, 3, 21, 3) and st.J_rotations.shape == (2, 3, 16, 3, 27)
+    for name in ("T_world_segment", "means", "covariances", "keypoints", "J_means", "J_rotations", "J_keypoints"):
+        torch.testing.assert_close(getattr(st, name).reshape(getattr(flat, name).shape), getattr(flat, name))
+    single = model64(p[0, 0])
+    assert single.keypoints.shape == (21, 3)
+    torch.testing.assert_close(single.keypoints, flat.keypoints[0])
+
+
+def test_state_jacobian_modes(model64):
+    p = random_poses(model64, 2, seed=4)
+    none, kp, seg = (model64.state(p, j) for j in ("none", "keypoints", "segments"))
+    assert none.J_keypoints is None and none.J_means is None and none.covariances is not None
+    assert kp.J_keypoints is not None and kp.J_means is None
+    assert seg.J_means is not None and seg.J_rotations is not None and seg.covariances is None
+    torch.testing.assert_close(seg.J_means, model64.state(p, "all").J_means)
+    with pytest.raises(TorchhandError, match="jacobians"):
+        model64.state(p, jacobians=True)
+
+
+def test_value_checks_can_be_switched_off(model32):
+    from torchhand.errors import value_checks, value_checks_enabled
+
+    bad = model32.rest_pose(1)
+    bad[0, 8] = float("nan")
+    with pytest.raises(NonFiniteError):
+        model32.state(bad)
+    assert torch.isnan(model32.state(bad, check=False).keypoints).any()  # the hot-loop path: no check, no sync
+    with value_checks(False):
+        assert not value_checks_enabled()
+        model32.keypoints(bad)
+    assert value_checks_enabled()
+    with pytest.raises(NonFiniteError):
+        model32.keypoints(bad)
+    with pytest.raises(ShapeError):  # shape checks stay on whatever the switch
+        with value_checks(False):
+            model32.keypoints(bad[:, :5])
+
+
+def test_principal_axes_are_buffers(model64):
+    lam, U = model64.segment_variances, model64.segment_axes_local
+    assert lam.shape == (16, 3) and U.shape == (16, 3, 3)
+    assert (lam[:, 1:] >= lam[:, :-1]).all()
+    torch.testing.assert_close(torch.linalg.det(U), torch.ones(16, dtype=torch.float64))
+    torch.testing.assert_close(U @ torch.diag_embed(lam) @ U.transpose(-1, -2), model64.segment_covariances_local)
+    assert "segment_axes_local" in dict(model64.named_buffers())
+
+
+def test_float32_to_float64_keeps_no_float32_rounding(model64):
+    moved = HandModel().to(torch.float64)
+    for name, buf in model64.named_buffers():
+        assert torch.equal(dict(moved.named_buffers())[name], buf), name
+    p = random_poses(model64, 3, seed=5)
+    assert torch.equal(moved.keypoints(p), model64.keypoints(p))

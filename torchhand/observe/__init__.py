@@ -12,7 +12,8 @@ from torchhand.lazy import lazy_exports
 _LAZY = {
     "Cameras": "torchhand.observe.cameras",
     "default_rig": "torchhand.observe.cameras",
-    "Grid": "torchhand.observe.sfs",
+    "Grid": "torchhand.observe.grid",
+    "ProjectionCache": "torchhand.observe.sfs",
     "carve": "torchhand.observe.sfs",
     "render_silhouettes": "torchhand.observe.render",
     "fill_cylinders": "torchhand.observe.voxels",
@@ -25,8 +26,9 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.observe.cameras import Cameras, default_rig
+    from torchhand.observe.grid import Grid
     from torchhand.observe.render import render_silhouettes
-    from torchhand.observe.sfs import Grid, carve
+    from torchhand.observe.sfs import ProjectionCache, carve
     from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
     from torchhand.observe.voxels import fill_cylinders
 
