@@ -150,3 +150,13 @@ def test_import_and_help_are_cheap():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
+
+
+def test_lazy_exports_resolve_on_first_use_and_refuse_unknown_names():
+    import torchhand.hand as hand
+
+    assert "HandModel" in dir(hand) and "motions" in dir(hand)
+    assert hand.motions.__name__ == "torchhand.hand.motions"  # a module export
+    assert hand.HandModel.__module__ == "torchhand.hand.model"
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        hand.nope  # noqa: B018
