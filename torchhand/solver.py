@@ -1,21 +1,84 @@
-"""Batched damped Gauss-Newton (Levenberg-Marquardt) with box limits and per-element convergence.
+"""One batched Levenberg-Marquardt state machine with box limits and per-element convergence.
 
-Written once and used by inverse kinematics (:meth:`HandModel.fit_keypoints`) and by both ECM M-steps. Every
-batch element has its own damping, step acceptance and convergence: a hard element neither stops nor slows the
-decisions of the others.
+Three loops drive it: :func:`gauss_newton` (inverse kinematics, :meth:`HandModel.fit_keypoints`, and the
+projections of both ECM M-steps) and the exact ECM loop (:mod:`torchhand.estimate.ecm`), which evaluates its
+trials with an E-step and accepts them on the observed-data log-posterior. The shared parts live here:
+
+- :class:`LMState`: the batched iteration state (trial and accepted point, cost, damping, iterations,
+  converged flags, the residual and Jacobian cached at the accepted point), with :meth:`LMState.select` to
+  compact the batch as elements converge;
+- :func:`lm_start`, :func:`lm_update` (acceptance, caching, damping), :func:`lm_step` (the damped step from the
+  cached linearisation) and :meth:`LMState.stalled`;
+- :class:`DampingPolicy` and its two named instances, :data:`SOLVER_DAMPING` and :data:`ECM_DAMPING`.
+
+Every batch element has its own damping, step acceptance and convergence: a hard element neither stops nor
+slows the decisions of the others. Shapes: B batch elements, D parameters, M residuals.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
-__all__ = ["SolverInfo", "gauss_newton", "damped_step"]
+__all__ = [
+    "SolverInfo",
+    "gauss_newton",
+    "damped_step",
+    "damped_step_normal",
+    "DampingPolicy",
+    "SOLVER_DAMPING",
+    "ECM_DAMPING",
+    "LMState",
+    "lm_start",
+    "lm_update",
+    "lm_step",
+]
 
 ResidualFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 RetractFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class DampingPolicy:
+    """How the Marquardt damping of each element moves.
+
+    Attributes:
+        initial: the damping of the first step.
+        down, up: divide by ``down`` after an accepted trial (never below ``floor``); multiply by ``up`` after a
+            rejected one.
+        floor: the smallest damping an accepted trial leads to.
+        cap: an element whose damping passes this has stalled: no step, however short, is accepted, so it sits
+            at a minimum (to the precision its cost is computed with) and ends.
+    """
+
+    initial: float = 1e-3
+    down: float = 3.0
+    up: float = 4.0
+    floor: float = 1e-9
+    cap: float = 1e8
+
+    def update(self, damping: torch.Tensor, accept: torch.Tensor) -> torch.Tensor:
+        """The next damping ``(B,)`` from the current one and the acceptance flags ``(B,)``."""
+        return torch.where(accept, (damping / self.down).clamp(min=self.floor), damping * self.up)
+
+
+#: :func:`gauss_newton`: exact Gauss-Newton models of the cost it accepts on, and cheap iterations (a few
+#: hundred residuals). Its damping may fall to 1e-9, so near a zero-residual solution it takes the pure
+#: Gauss-Newton step and converges quadratically; it gives up only past 1e8, where even a gradient step of
+#: relative length 1e-8 fails to lower the cost.
+SOLVER_DAMPING = DampingPolicy(floor=1e-9, cap=1e8)
+
+#: The exact ECM loop: its steps come from the linearised EM surrogate, not from the objective it accepts on
+#: (the observed-data log-posterior, a float32 sum over thousands of voxels), and each iteration costs a full
+#: forward kinematics and E-step. EM converges linearly whatever the damping, so a floor below 1e-7 buys no
+#: speed; near the optimum the gain falls under the rounding noise of the log-posterior and trials are
+#: rejected for noise, so the cap is lower: a frame in that state ends after about 15 rejections from the
+#: initial damping instead of the solver policy's 18 (each one a wasted E-step). The demo's numbers were tuned
+#: with these values; ``tests/test_solver.py`` shows the difference of the cap.
+ECM_DAMPING = DampingPolicy(floor=1e-7, cap=1e6)
 
 
 @dataclass
@@ -28,8 +91,117 @@ class SolverInfo:
     damping: torch.Tensor
 
 
-def _add(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
-    return x + dx
+@dataclass
+class LMState:
+    """The iteration state of a batch of least-squares problems, every field a batched tensor.
+
+    Attributes:
+        x: ``(B, D)`` the point evaluated last (the latest trial).
+        x_accepted: ``(B, D)`` the best point so far, where the cache below was evaluated.
+        cost: ``(B,)`` the cost at ``x_accepted`` (minimised; ``+inf`` before the first evaluation).
+        damping: ``(B,)`` the Marquardt damping of the next step.
+        iterations: ``(B,)`` long, evaluations while the element was active.
+        converged: ``(B,)`` bool, the element has ended (it is left alone from then on).
+        residual: ``(B, M)`` residuals at ``x_accepted`` (None before the first evaluation).
+        jacobian: ``(B, M, D)`` their Jacobian with respect to the local increment (None likewise).
+    """
+
+    x: torch.Tensor
+    x_accepted: torch.Tensor
+    cost: torch.Tensor
+    damping: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    residual: torch.Tensor | None = None
+    jacobian: torch.Tensor | None = None
+
+    @property
+    def active(self) -> torch.Tensor:
+        """``(B,)`` bool: the elements still iterating."""
+        return ~self.converged
+
+    def stalled(self, policy: DampingPolicy) -> torch.Tensor:
+        """``(B,)`` bool: active elements whose damping has passed the policy's cap."""
+        return self.active & (self.damping > policy.cap)
+
+    def select(self, keep: torch.Tensor) -> LMState:
+        """The state of the elements ``keep`` (indices ``(B',)`` or a bool mask ``(B,)``), e.g. to compact a batch."""
+        return LMState(**{f.name: _index(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
+
+    def info(self) -> SolverInfo:
+        """The per-element outcome."""
+        return SolverInfo(iterations=self.iterations, cost=self.cost, converged=self.converged, damping=self.damping)
+
+
+def _index(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
+    return None if t is None else t[keep]
+
+
+def lm_start(
+    x: torch.Tensor,
+    policy: DampingPolicy,
+    cost: torch.Tensor | None = None,
+    residual: torch.Tensor | None = None,
+    jacobian: torch.Tensor | None = None,
+    converged: torch.Tensor | None = None,
+) -> LMState:
+    """The state before the first step from ``x (B, D)``.
+
+    With ``cost``, ``residual``, ``jacobian`` (the evaluation at ``x``) the start counts as accepted; without
+    them the first :func:`lm_update` evaluates ``x`` and accepts it (its cost starts at ``+inf``).
+    """
+    B = x.shape[0]
+    if cost is None:
+        cost = torch.full((B,), float("inf"), dtype=x.dtype, device=x.device)
+    if converged is None:
+        converged = torch.zeros(B, dtype=torch.bool, device=x.device)
+    return LMState(
+        x=x,
+        x_accepted=x,
+        cost=cost,
+        damping=torch.full((B,), policy.initial, dtype=x.dtype, device=x.device),
+        iterations=torch.zeros(B, dtype=torch.long, device=x.device),
+        converged=converged,
+        residual=residual,
+        jacobian=jacobian,
+    )
+
+
+def lm_update(
+    state: LMState,
+    x: torch.Tensor,
+    cost: torch.Tensor,
+    residual: torch.Tensor,
+    jacobian: torch.Tensor,
+    policy: DampingPolicy,
+) -> tuple[LMState, torch.Tensor]:
+    """Take the evaluation of a trial ``x (B, D)``: ``cost (B,)``, ``residual (B, M)``, ``jacobian (B, M, D)``.
+
+    An active element accepts the trial when its cost is finite and not above the accepted one; the accepted
+    point, cost and cached linearisation move to the trial there. Every active element counts an iteration and
+    the damping follows ``policy``. Convergence is the caller's decision. Returns the new state and the
+    acceptance flags ``(B,)``.
+    """
+    active = state.active
+    accept = active & (cost <= state.cost) & torch.isfinite(cost)
+    r_acc = residual if state.residual is None else state.residual
+    J_acc = jacobian if state.jacobian is None else state.jacobian
+    new = LMState(
+        x=x,
+        x_accepted=torch.where(accept[:, None], x, state.x_accepted),
+        cost=torch.where(accept, cost, state.cost),
+        damping=policy.update(state.damping, accept),
+        iterations=state.iterations + active.long(),
+        converged=state.converged,
+        residual=torch.where(accept[:, None], residual, r_acc),
+        jacobian=torch.where(accept[:, None, None], jacobian, J_acc),
+    )
+    return new, accept
+
+
+def lm_step(state: LMState, lower: torch.Tensor | None = None, upper: torch.Tensor | None = None) -> torch.Tensor:
+    """The damped step ``dx (B, D)`` from the accepted point's cached linearisation (see :func:`damped_step`)."""
+    return damped_step(state.residual, state.jacobian, state.damping, state.x_accepted, lower, upper)
 
 
 def damped_step(
@@ -77,6 +249,14 @@ def damped_step_normal(
     return -torch.cholesky_solve(g[..., None], L).squeeze(-1)
 
 
+def _add(x: torch.Tensor, dx: torch.Tensor) -> torch.Tensor:
+    return x + dx
+
+
+def _half_squared_norm(r: torch.Tensor) -> torch.Tensor:
+    return 0.5 * (r * r).sum(-1)
+
+
 def gauss_newton(
     fn: ResidualFn,
     x0: torch.Tensor,
@@ -84,14 +264,15 @@ def gauss_newton(
     lower: torch.Tensor | None = None,
     upper: torch.Tensor | None = None,
     max_iters: int = 50,
-    damping: float = 1e-3,
+    damping: float = SOLVER_DAMPING.initial,
     rtol: float = 1e-7,
     atol: float = 0.0,
     step_tol: float = 1e-9,
-    max_damping: float = 1e8,
+    max_damping: float = SOLVER_DAMPING.cap,
     cost_tol: float = 0.0,
-    damping_down: float = 3.0,
-    damping_up: float = 4.0,
+    damping_down: float = SOLVER_DAMPING.down,
+    damping_up: float = SOLVER_DAMPING.up,
+    damping_floor: float = SOLVER_DAMPING.floor,
 ) -> tuple[torch.Tensor, SolverInfo]:
     """Minimise ``0.5 |r(x)|^2`` per batch element from ``x0 (B, D)``.
 
@@ -105,14 +286,15 @@ def gauss_newton(
         step_tol: an element also ends when its step norm falls below this.
         max_damping: an element whose damping passes this without progress is at a minimum and ends.
         cost_tol: an element whose cost falls to this is done (the residual is as small as it needs to be).
-        damping_down, damping_up: factors applied to the damping after an accepted / a rejected step.
+        damping_down, damping_up: factors applied to the damping after an accepted / a rejected step;
+            damping_floor: the smallest damping (the defaults are :data:`SOLVER_DAMPING`).
 
     Returns:
         ``x (B, D)`` and a :class:`SolverInfo`. A step is only accepted when it does not raise the cost, so the
         returned cost never exceeds the starting one.
     """
     retract = retract or _add
-    B = x0.shape[0]
+    policy = DampingPolicy(initial=damping, down=damping_down, up=damping_up, floor=damping_floor, cap=max_damping)
 
     def clamp(x):
         if lower is None:
@@ -121,28 +303,19 @@ def gauss_newton(
 
     x = clamp(x0)
     r, J = fn(x)
-    cost = 0.5 * (r * r).sum(-1)
-    lam = torch.full((B,), damping, dtype=x.dtype, device=x.device)
-    done = torch.zeros(B, dtype=torch.bool, device=x.device)
-    iters = torch.zeros(B, dtype=torch.long, device=x.device)
-    done = done | (cost <= cost_tol)
+    cost = _half_squared_norm(r)
+    state = lm_start(x, policy, cost, r, J, converged=cost <= cost_tol)
     for _ in range(max_iters):
-        dx = damped_step(r, J, lam, x, lower, upper)
-        x_new = clamp(retract(x, dx))
+        dx = lm_step(state, lower, upper)
+        x_new = clamp(retract(state.x_accepted, dx))
         r_new, J_new = fn(x_new)
-        cost_new = 0.5 * (r_new * r_new).sum(-1)
-        active = ~done
-        accept = active & (cost_new <= cost) & torch.isfinite(cost_new)
-        iters = iters + active.long()
-        small = (cost - cost_new) <= rtol * cost + atol
+        cost_new = _half_squared_norm(r_new)
+        active, cost_old = state.active, state.cost
+        state, accept = lm_update(state, x_new, cost_new, r_new, J_new, policy)
+        small = (cost_old - cost_new) <= rtol * cost_old + atol
         tiny_step = dx.norm(dim=-1) < step_tol
-        x = torch.where(accept[:, None], x_new, x)
-        r = torch.where(accept[:, None], r_new, r)
-        J = torch.where(accept[:, None, None], J_new, J)
-        cost = torch.where(accept, cost_new, cost)
-        lam = torch.where(accept, (lam / damping_down).clamp(min=1e-9), lam * damping_up)
-        done = done | (accept & (small | tiny_step)) | (active & (lam > max_damping)) | (active & tiny_step)
-        done = done | (cost <= cost_tol)
-        if bool(done.all()):
+        done = state.converged | (accept & (small | tiny_step)) | state.stalled(policy) | (active & tiny_step)
+        state.converged = done | (state.cost <= cost_tol)
+        if bool(state.converged.all()):
             break
-    return x, SolverInfo(iterations=iters, cost=cost, converged=done, damping=lam)
+    return state.x_accepted, state.info()

@@ -1,4 +1,10 @@
-"""The ECM loop: E-step, mixing-weight update, constrained M-step, per-element convergence."""
+"""The ECM loop: E-step, mixing-weight update, constrained M-step, per-element convergence.
+
+A fit runs in stages (the coarse-to-fine extra variances, then the final one), each to convergence. A stage's
+frames are a :class:`Frames` (the per-frame data, compacted with the batch) and a :class:`Stage` (the constants
+of all its frames); the exact loop iterates an :class:`ExactState` (the Levenberg-Marquardt state of
+:mod:`torchhand.solver` plus the mixing weights), the paper loop a :class:`StageResult`.
+"""
 
 from __future__ import annotations
 
@@ -9,15 +15,26 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.mixture import _e_step_kn, _features, _statistics_kn, outlier_log_density, update_log_weights
+from torchhand.estimate.mixture import (
+    Statistics,
+    e_step_kn,
+    outlier_log_density,
+    sufficient_statistics_kn,
+    update_log_weights,
+    voxel_features,
+)
 from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
-from torchhand.hand.model import HandModel, retract_pose
-from torchhand.solver import damped_step
+from torchhand.hand.model import HandModel, HandState, Jacobians, retract_pose
+from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
+from torchhand.solver import ECM_DAMPING, LMState, lm_start, lm_step, lm_update
 
 __all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "estimate_voxel_size", "WIDE_BASIN"]
 
 #: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
 WIDE_BASIN = (1e-4, 2.5e-5)
+
+#: the outlier component's mixing-weight floor (the segments' floor is ``ECMConfig.weight_floor`` of their share)
+OUTLIER_WEIGHT_FLOOR = 1e-3
 
 
 @dataclass
@@ -129,12 +146,12 @@ def ecm(
     config = config or ECMConfig()
     check_tensor(points, "B N 3", "points")
     check_mask(mask, points)
-    check_tensor(init, "B 27", "init")
+    check_tensor(init, f"B {NUM_PARAMS}", "init")
     check_same_device(points, mask, init, model.lower, names=("points", "mask", "init", "model"))
     B = points.shape[0]
     if init.shape[0] != B:
         raise ShapeError(f"init: expected {B} poses like points, got {init.shape[0]}")
-    K = 17 if config.outliers else 16
+    K = NUM_COMPONENTS if config.outliers else NUM_SEGMENTS
     if log_weights is None:
         log_weights = initial_log_weights(model, B, config.outliers, config.outlier_weight)
     elif log_weights.shape != (B, K):
@@ -146,37 +163,134 @@ def ecm(
     centre = (points * mask[..., None]).sum(1) / n_valid.clamp(min=1)[:, None]
     pts = (points - centre[:, None]) * mask[..., None]
     pose = model.clamp(init.clone())
-    pose[:, :3] = pose[:, :3] - centre
-    prior_pose = pose.clone()
-    # outlier densities of the stages: uniform over the voxels' bounding box (wide basin), then uniform over
-    # the occupied volume (robust: segments keep only voxels they explain better than the data's own density)
-    stages = [(None, ev) for ev in config.coarse_to_fine] + [(None, config.extra_variance)]
+    pose[:, PALM_T] = pose[:, PALM_T] - centre
+    frames = Frames(voxel_features(pts), mask, pose.clone(), n_valid)
+    loop = _loop_exact if config.method == "exact" else _loop_paper
+    iters = torch.zeros(B, dtype=torch.long, device=points.device)
+    for stage, outlier_log in _stages(model, config, pts, mask, n_valid):
+        stage_frames = dataclasses.replace(frames, outlier_log=outlier_log)
+        result = loop(model, stage_frames, stage, pose, log_weights, empty.clone())
+        pose, log_weights = result.pose, result.log_weights
+        iters = iters + result.iterations
+    pose[:, PALM_T] = pose[:, PALM_T] + centre
+    pose = torch.where(empty[:, None], model.clamp(init), pose)
+    loglik = torch.where(empty, torch.zeros_like(result.loglik), result.loglik)
+    info = ECMInfo(iters, loglik, result.converged & ~empty, empty, log_weights.exp())
+    return pose, log_weights, info
+
+
+@dataclass(frozen=True)
+class Stage:
+    """The constants of one ECM stage, shared by all its frames.
+
+    Attributes:
+        config: the settings, with the stage's ``extra_variance``.
+        floor: ``(K,)`` the mixing weights' floor.
+        outlier_cap: the outlier weight's upper bound (None: none).
+    """
+
+    config: ECMConfig
+    floor: torch.Tensor
+    outlier_cap: float | None
+
+
+@dataclass
+class Frames:
+    """The data of a batch of frames, fixed during a stage (centred: see :func:`ecm`).
+
+    Attributes:
+        features: ``(B, N, 10)`` the voxels' :func:`~torchhand.estimate.mixture.voxel_features`.
+        mask: ``(B, N)`` bool, the valid voxels.
+        prior_pose: ``(B, 27)`` the frames' starting poses, where the joint prior pulls.
+        n_valid: ``(B,)`` the number of valid voxels.
+        outlier_log: ``(B,)`` the outlier component's log-density in this stage (None without the component).
+    """
+
+    features: torch.Tensor
+    mask: torch.Tensor
+    prior_pose: torch.Tensor
+    n_valid: torch.Tensor
+    outlier_log: torch.Tensor | None = None
+
+    def select(self, keep: torch.Tensor) -> Frames:
+        """The frames ``keep`` (indices or a bool mask over the batch)."""
+        return Frames(**{f.name: _index(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
+
+
+@dataclass
+class StageResult:
+    """A stage's outcome per frame: pose ``(B, 27)``, log_weights ``(B, K)``, loglik ``(B,)`` (of the accepted
+    pose's E-step), iterations ``(B,)``, converged ``(B,)``."""
+
+    pose: torch.Tensor
+    log_weights: torch.Tensor
+    loglik: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+
+
+@dataclass
+class ExactState:
+    """The exact loop's iteration state.
+
+    Attributes:
+        lm: the Levenberg-Marquardt state over the poses ``(B, 27)``; its cost is minus the observed-data
+            log-posterior (log-likelihood plus joint prior), its cache the exact M-step objective linearised at
+            the accepted pose.
+        log_weights: ``(B, K)`` the mixing weights that the accepted pose's E-step gives.
+        loglik: ``(B,)`` the accepted pose's log-likelihood.
+    """
+
+    lm: LMState
+    log_weights: torch.Tensor
+    loglik: torch.Tensor
+
+    def select(self, keep: torch.Tensor) -> ExactState:
+        """The state of the frames ``keep``."""
+        return ExactState(self.lm.select(keep), self.log_weights[keep], self.loglik[keep])
+
+
+@dataclass
+class _EStep:
+    """What one E-step at a pose gives: the kinematics, log-likelihood ``(B,)``, sufficient statistics, the joint
+    prior's weights ``(B, 21)`` and the updated log mixing weights ``(B, K)``."""
+
+    kinematics: HandState
+    loglik: torch.Tensor
+    stats: Statistics
+    prior_weights: torch.Tensor
+    log_weights: torch.Tensor
+
+
+def _index(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
+    return None if t is None else t[keep]
+
+
+def _stages(
+    model: HandModel, config: ECMConfig, pts: torch.Tensor, mask: torch.Tensor, n_valid: torch.Tensor
+) -> list[tuple[Stage, torch.Tensor | None]]:
+    """The stages of a fit and their outlier log-densities ``(B,)``: each coarse-to-fine extra variance with the
+    density uniform over the voxels' bounding box (wide basin), then ``config.extra_variance`` with the final
+    density (``config.outlier_density``: the box, or uniform over the occupied volume, robust: segments keep
+    only voxels they explain better than the data's own density)."""
+    box = final = None
     if config.outliers:
         box = outlier_log_density(pts, mask)
         final = box
         if config.outlier_density == "occupied":
             vs = estimate_voxel_size(pts, mask) if config.voxel_size is None else config.voxel_size
             final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * vs**3))
-        stages = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
-    feats = _features(pts)
     floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
     cap = None
     if config.outliers:
-        floor[-1] = 1e-3
+        floor[-1] = OUTLIER_WEIGHT_FLOOR
         cap = config.outlier_cap if config.outlier_cap < 1 else None
-    loop = _loop_exact if config.method == "exact" else _loop_paper
-    iters = torch.zeros(B, dtype=torch.long, device=points.device)
-    for olog, ev in stages:
+    plan = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
+    stages = []
+    for olog, ev in plan:
         cfg = config if ev == config.extra_variance else dataclasses.replace(config, extra_variance=ev)
-        pose, log_weights, loglik, it, converged = loop(
-            model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, empty.clone(), n_valid, cfg
-        )
-        iters = iters + it
-    pose[:, :3] = pose[:, :3] + centre
-    pose = torch.where(empty[:, None], model.clamp(init), pose)
-    loglik = torch.where(empty, torch.zeros_like(loglik), loglik)
-    info = ECMInfo(iters, loglik, converged & ~empty, empty, log_weights.exp())
-    return pose, log_weights, info
+        stages.append((Stage(cfg, floor, cap), olog))
+    return stages
 
 
 def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 24) -> torch.Tensor:
@@ -201,107 +315,136 @@ def _counts(resp, resp_out):
 
 def _prior_logpdf(pose, prior_pose, weight):
     """Log of the joint prior ``(B,)``; ``weight`` a number or per joint ``(B, 21)``."""
-    return -0.5 * (weight * (pose[:, 6:] - prior_pose[:, 6:]) ** 2).sum(-1)
+    return -0.5 * (weight * (pose[:, JOINTS] - prior_pose[:, JOINTS]) ** 2).sum(-1)
 
 
-def _loop_exact(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, done, n_valid, config):
+def _e_step(
+    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, jacobians: Jacobians
+) -> _EStep:
+    """The E-step of ``frames`` at ``pose (B, 27)`` with ``log_weights (B, K)``, and what follows from it."""
+    config = stage.config
+    st = model.state(pose, jacobians, check=False)
+    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    resp, resp_out, ll = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
+    stats = sufficient_statistics_kn(frames.features, resp)
+    pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
+    new_lw = update_log_weights(_counts(resp, resp_out), stage.floor, stage.outlier_cap)
+    return _EStep(st, ll, stats, pw, new_lw)
+
+
+def _loop_exact(
+    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, done: torch.Tensor
+) -> StageResult:
     """Levenberg-Marquardt on the EM surrogate, one forward kinematics per iteration.
 
     Each iteration evaluates the trial pose's E-step; the observed-data log-posterior decides acceptance. An
     accepted trial's sufficient statistics give the exact M-step objective, linearised at the trial with the
     same kinematics; a damped Gauss-Newton step on it proposes the next trial. A rejected trial is retried from
-    the last accepted linearisation with more damping, so the objective never decreases.
+    the last accepted linearisation with more damping, so the objective never decreases. The damping follows
+    :data:`torchhand.solver.ECM_DAMPING`.
 
     Converged elements leave the working set: when fewer than ``compact_fraction`` of it are still active, the
-    batch is compacted, so a few hard frames do not keep the whole batch iterating.
+    batch is compacted, so a few hard frames do not keep the whole batch iterating. ``done (B,)`` flags the
+    frames not to fit (the empty ones).
     """
+    config = stage.config
     B = pose.shape[0]
     dev, dt = pose.device, pose.dtype
-    out_pose, out_lw = pose.clone(), log_weights.clone()
-    out_ll = torch.full((B,), -math.inf, dtype=dt, device=dev)
-    out_iters = torch.zeros(B, dtype=torch.long, device=dev)
-    out_conv = torch.zeros(B, dtype=torch.bool, device=dev)
-    W = (~done).nonzero().squeeze(1)
-    w = {
-        "feats": feats[W], "mask": mask[W], "prior": prior_pose[W], "n_valid": n_valid[W],
-        "olog": None if olog is None else olog[W], "pose": pose[W], "pose_acc": pose[W], "lw": log_weights[W],
-        "best": torch.full((len(W),), -math.inf, dtype=dt, device=dev),
-        "loglik": torch.full((len(W),), -math.inf, dtype=dt, device=dev),
-        "lam": torch.full((len(W),), 1e-3, dtype=dt, device=dev),
-        "iters": torch.zeros(len(W), dtype=torch.long, device=dev),
-        "conv": torch.zeros(len(W), dtype=torch.bool, device=dev),
-        "r_acc": None, "J_acc": None,
-    }  # fmt: skip
-
-    def write_back():
-        out_pose[W], out_lw[W], out_ll[W] = w["pose_acc"], w["lw"], w["loglik"]
-        out_iters[W], out_conv[W] = w["iters"], w["conv"]
-
+    result = StageResult(
+        pose=pose.clone(),
+        log_weights=log_weights.clone(),
+        loglik=torch.full((B,), -math.inf, dtype=dt, device=dev),
+        iterations=torch.zeros(B, dtype=torch.long, device=dev),
+        converged=torch.zeros(B, dtype=torch.bool, device=dev),
+    )
+    W = (~done).nonzero().squeeze(1)  # the working set: indices into the batch
+    frames = frames.select(W)
+    state = ExactState(
+        lm_start(pose[W], ECM_DAMPING), log_weights[W], torch.full((len(W),), -math.inf, dtype=dt, device=dev)
+    )
     for _ in range(config.max_iters if len(W) else 0):
-        pose_w, prior_w = w["pose"], w["prior"]
-        st = model.state(pose_w, "segments", check=False)
-        P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-        resp, resp_out, ll = _e_step_kn(w["feats"], w["mask"], st.means, P, logdet, w["lw"], w["olog"])
-        stats = _statistics_kn(w["feats"], resp)
-        pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
-        obj = ll + _prior_logpdf(pose_w, prior_w, pw)
-        active = ~w["conv"]
-        accept = active & (obj >= w["best"])
-        gain = (obj - w["best"]) / w["n_valid"].clamp(min=1)
-        r, J = ExactObjective(model, stats, prior_w, pw, config.extra_variance)(pose_w, st)
-        if w["r_acc"] is None:
-            w["r_acc"], w["J_acc"] = r, J
-        w["r_acc"] = torch.where(accept[:, None], r, w["r_acc"])
-        w["J_acc"] = torch.where(accept[:, None, None], J, w["J_acc"])
-        w["pose_acc"] = torch.where(accept[:, None], pose_w, w["pose_acc"])
-        new_lw = update_log_weights(_counts(resp, resp_out), floor, cap)
-        w["lw"] = torch.where(accept[:, None], new_lw, w["lw"])
-        w["loglik"] = torch.where(accept, ll, w["loglik"])
-        w["best"] = torch.where(accept, obj, w["best"])
-        w["lam"] = torch.where(accept, (w["lam"] / 3).clamp(min=1e-7), w["lam"] * 4)
-        w["iters"] = w["iters"] + active.long()
-        step = damped_step(w["r_acc"], w["J_acc"], w["lam"], w["pose_acc"], model.lower, model.upper)
-        small = step.abs().amax(-1) < config.step_tol
-        w["conv"] = w["conv"] | (active & ((accept & (gain < config.tol) & small) | (w["lam"] > 1e6)))
-        if bool(w["conv"].all()):
+        state, step = _exact_iteration(model, frames, stage, state)
+        lm = state.lm
+        if bool(lm.converged.all()):
             break
-        trial = model.clamp(retract_pose(w["pose_acc"], step * config.relaxation))
-        w["pose"] = torch.where(w["conv"][:, None], w["pose_acc"], trial)
-        still = ~w["conv"]
+        trial = model.clamp(retract_pose(lm.x_accepted, step * config.relaxation))
+        lm.x = torch.where(lm.converged[:, None], lm.x_accepted, trial)
+        still = lm.active
         if int(still.sum()) < config.compact_fraction * len(W):
-            write_back()
+            _write_back(result, W, state)
             keep = still.nonzero().squeeze(1)
-            W = W[keep]
-            w = {k: (None if v is None else v[keep]) for k, v in w.items()}
-    write_back()
-    return out_pose, out_lw, out_ll, out_iters, out_conv
+            W, frames, state = W[keep], frames.select(keep), state.select(keep)
+    _write_back(result, W, state)
+    return result
 
 
-def _loop_paper(model, pts, feats, mask, pose, prior_pose, log_weights, olog, floor, cap, done, n_valid, config):
-    """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence."""
+def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: ExactState):
+    """Evaluate the trial ``state.lm.x``, accept or reject it, and propose the next step ``(B, 27)`` from the
+    accepted linearisation. Returns the new state (convergence decided) and the step."""
+    config = stage.config
+    lm = state.lm
+    pose = lm.x
+    e = _e_step(model, frames, stage, pose, state.log_weights, "segments")
+    objective = e.loglik + _prior_logpdf(pose, frames.prior_pose, e.prior_weights)
+    objective_fn = ExactObjective(model, e.stats, frames.prior_pose, e.prior_weights, config.extra_variance)
+    r, J = objective_fn(pose, e.kinematics)
+    gain = (objective - (-lm.cost)) / frames.n_valid.clamp(min=1)  # per voxel, over the accepted objective
+    lm, accept = lm_update(lm, pose, -objective, r, J, ECM_DAMPING)
+    log_weights = torch.where(accept[:, None], e.log_weights, state.log_weights)
+    loglik = torch.where(accept, e.loglik, state.loglik)
+    step = lm_step(lm, model.lower, model.upper)
+    small = step.abs().amax(-1) < config.step_tol
+    lm.converged = lm.converged | (accept & (gain < config.tol) & small) | lm.stalled(ECM_DAMPING)
+    return ExactState(lm, log_weights, loglik), step
+
+
+def _write_back(result: StageResult, W: torch.Tensor, state: ExactState) -> None:
+    """Copy the working set's state into the stage's result at the batch indices ``W``."""
+    result.pose[W], result.log_weights[W], result.loglik[W] = state.lm.x_accepted, state.log_weights, state.loglik
+    result.iterations[W], result.converged[W] = state.lm.iterations, state.lm.converged
+
+
+def _loop_paper(
+    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, done: torch.Tensor
+) -> StageResult:
+    """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence.
+
+    ``done (B,)`` flags the frames not to fit (the empty ones); a frame is done once its log-likelihood changes
+    by less than ``tol`` per voxel and no pose parameter moves by more than ``step_tol``.
+    """
+    config = stage.config
     B = pose.shape[0]
     dev, dt = pose.device, pose.dtype
-    iters = torch.zeros(B, dtype=torch.long, device=dev)
-    converged = torch.zeros(B, dtype=torch.bool, device=dev)
-    loglik = torch.full((B,), -math.inf, dtype=dt, device=dev)
+    result = StageResult(
+        pose=pose,
+        log_weights=log_weights,
+        loglik=torch.full((B,), -math.inf, dtype=dt, device=dev),
+        iterations=torch.zeros(B, dtype=torch.long, device=dev),
+        converged=torch.zeros(B, dtype=torch.bool, device=dev),
+    )
     for _ in range(config.max_iters):
-        st = model.state(pose, check=False)
-        P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-        resp, resp_out, ll = _e_step_kn(feats, mask, st.means, P, logdet, log_weights, olog)
-        stats = _statistics_kn(feats, resp)
-        new_lw = update_log_weights(_counts(resp, resp_out), floor, cap)
-        pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
-        new_pose, _ = paper_m_step(model, pose, stats, prior_pose, pw, config.m_iters)
-        active = ~done
-        iters = iters + active.long()
-        step = (new_pose - pose).abs().amax(-1)
-        dll = (ll - loglik).abs() / n_valid.clamp(min=1)
-        conv = active & (dll < config.tol) & (step < config.step_tol)
-        pose = torch.where(active[:, None], new_pose, pose)
-        log_weights = torch.where(active[:, None], new_lw, log_weights)
-        loglik = torch.where(active, ll, loglik)
-        converged = converged | conv
+        result, conv = _paper_iteration(model, frames, stage, result, ~done)
         done = done | conv
         if bool(done.all()):
             break
-    return pose, log_weights, loglik, iters, converged
+    return result
+
+
+def _paper_iteration(model: HandModel, frames: Frames, stage: Stage, result: StageResult, active: torch.Tensor):
+    """One E-step and paper M-step of the ``active (B,)`` frames; returns the new result and the frames that
+    converged in it."""
+    config = stage.config
+    pose = result.pose
+    e = _e_step(model, frames, stage, pose, result.log_weights, "none")
+    new_pose, _ = paper_m_step(model, pose, e.stats, frames.prior_pose, e.prior_weights, config.m_iters)
+    step = (new_pose - pose).abs().amax(-1)
+    dll = (e.loglik - result.loglik).abs() / frames.n_valid.clamp(min=1)
+    conv = active & (dll < config.tol) & (step < config.step_tol)
+    new = StageResult(
+        pose=torch.where(active[:, None], new_pose, pose),
+        log_weights=torch.where(active[:, None], e.log_weights, result.log_weights),
+        loglik=torch.where(active, e.loglik, result.loglik),
+        iterations=result.iterations + active.long(),
+        converged=result.converged | conv,
+    )
+    return new, conv

@@ -4,6 +4,11 @@ Pure tensor functions: log-densities, the E-step (responsibilities in log space,
 component sufficient statistics, and the mixing-weight update with a floor.
 
 Shapes: B frames, N voxels (padded, with ``mask (B, N)``), K components (16 segments, 17 with the outlier).
+
+The kernels (``voxel_features``, ``log_gaussians_kn``, ``e_step_kn``, ``sufficient_statistics_kn``) work on the
+voxels' features ``(B, N, 10)``, computed once per frame, and in the ``(B, K, N)`` layout, where the reductions
+over the components are fastest; the estimator's loops call them. ``log_gaussians``, ``e_step`` and
+``sufficient_statistics`` are the same kernels on points in the ``(B, N, K)`` layout.
 """
 
 from __future__ import annotations
@@ -13,9 +18,15 @@ from dataclasses import dataclass
 
 import torch
 
+from torchhand.layout import NUM_COMPONENTS, NUM_SEGMENTS
+
 __all__ = [
     "Statistics",
     "quadratic_features",
+    "voxel_features",
+    "log_gaussians_kn",
+    "e_step_kn",
+    "sufficient_statistics_kn",
     "log_gaussians",
     "e_step",
     "sufficient_statistics",
@@ -48,15 +59,24 @@ def log_gaussians(
     per-frame centroid from points and means) to keep float32 cancellation small. The result is a transposed
     view of a ``(B, K, N)`` tensor (the layout the reductions over K are fastest in).
     """
-    return _log_gaussians_kn(_features(points), means, precisions, logdets).transpose(1, 2)
+    return log_gaussians_kn(voxel_features(points), means, precisions, logdets).transpose(1, 2)
 
 
-def _features(points: torch.Tensor) -> torch.Tensor:
-    """``(B, N, 3) -> (B, N, 10)``: ``[xx, yy, zz, xy, xz, yz, x, y, z, 1]``."""
+def voxel_features(points: torch.Tensor) -> torch.Tensor:
+    """``points (B, N, 3) -> (B, N, 10)``: ``[xx, yy, zz, xy, xz, yz, x, y, z, 1]``, the monomials that make a
+    Gaussian's log-density and a component's moments linear in the voxel (see :func:`log_gaussians`)."""
     return torch.cat([quadratic_features(points), points, torch.ones_like(points[..., :1])], -1)
 
 
-def _log_gaussians_kn(feats, means, precisions, logdets, log_weights=None) -> torch.Tensor:
+def log_gaussians_kn(
+    feats: torch.Tensor,
+    means: torch.Tensor,
+    precisions: torch.Tensor,
+    logdets: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """:func:`log_gaussians` from the features ``feats (B, N, 10)`` of :func:`voxel_features`, in the
+    ``(B, K, N)`` layout; with ``log_weights (B, K)`` each component's log weight is added."""
     P = precisions
     Pmu = (P @ means[..., None]).squeeze(-1)  # (B, K, 3)
     coef = torch.cat(
@@ -102,27 +122,36 @@ def e_step(
         responsibilities ``(B, N, K)`` (rows of padded voxels are zero) and the log-likelihood ``(B,)``
         summed over the valid voxels.
     """
-    resp, resp_out, loglik = _e_step_kn(
-        _features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity
+    resp, resp_out, loglik = e_step_kn(
+        voxel_features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity
     )
     if resp_out is not None:
         resp = torch.cat([resp, resp_out[:, None]], 1)
     return resp.transpose(1, 2), loglik
 
 
-def _e_step_kn(feats, mask, means, precisions, logdets, log_weights, outlier_logdensity):
-    """E-step in the ``(B, K, N)`` layout, in place where it can be.
+def e_step_kn(
+    feats: torch.Tensor,
+    mask: torch.Tensor,
+    means: torch.Tensor,
+    precisions: torch.Tensor,
+    logdets: torch.Tensor,
+    log_weights: torch.Tensor,
+    outlier_logdensity: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """:func:`e_step` from the features ``feats (B, N, 10)`` of :func:`voxel_features`, in the ``(B, K, N)``
+    layout, in place where it can be (no checks: the estimator's loops call it).
 
-    Returns the segment responsibilities ``(B, 16, N)``, the outlier responsibilities ``(B, N)`` (or None) and
-    the log-likelihood ``(B,)``.
+    Returns the segment responsibilities ``(B, 16, N)``, the outlier responsibilities ``(B, N)`` (None without
+    the outlier component) and the log-likelihood ``(B,)``.
     """
-    logp = _log_gaussians_kn(feats, means, precisions, logdets, log_weights[:, :16])  # (B, 16, N)
+    logp = log_gaussians_kn(feats, means, precisions, logdets, log_weights[:, :NUM_SEGMENTS])  # (B, 16, N)
     top = logp.amax(1)  # (B, N)
     out = None
-    if log_weights.shape[-1] == 17:
+    if log_weights.shape[-1] == NUM_COMPONENTS:
         if outlier_logdensity is None:
-            raise ValueError("e_step: 17 weights need outlier_logdensity")
-        out = (outlier_logdensity + log_weights[:, 16])[:, None].expand_as(top)
+            raise ValueError(f"e_step: {NUM_COMPONENTS} weights need outlier_logdensity")
+        out = (outlier_logdensity + log_weights[:, NUM_SEGMENTS])[:, None].expand_as(top)
         top = torch.maximum(top, out)
     # clamped: keeps exp out of slow float32 denormals
     p = logp.sub_(top[:, None]).clamp_(min=-80.0).exp_()
@@ -152,11 +181,13 @@ class Statistics:
 
 def sufficient_statistics(points: torch.Tensor, resp: torch.Tensor, eps: float = 1e-9) -> Statistics:
     """Counts, weighted means and scatter of the first 16 components from ``resp (B, N, K)``."""
-    return _statistics_kn(_features(points), resp.transpose(1, 2)[:, :16], eps)
+    return sufficient_statistics_kn(voxel_features(points), resp.transpose(1, 2)[:, :NUM_SEGMENTS], eps)
 
 
-def _statistics_kn(feats: torch.Tensor, resp_kn: torch.Tensor, eps: float = 1e-9) -> Statistics:
-    m = resp_kn[:, :16] @ feats  # (B, K, 10): second moments, first moments, counts in one matmul
+def sufficient_statistics_kn(feats: torch.Tensor, resp_kn: torch.Tensor, eps: float = 1e-9) -> Statistics:
+    """:func:`sufficient_statistics` from the features ``feats (B, N, 10)`` of :func:`voxel_features` and the
+    responsibilities in the ``(B, K, N)`` layout (the first 16 components are used)."""
+    m = resp_kn[:, :NUM_SEGMENTS] @ feats  # (B, K, 10): second moments, first moments, counts in one matmul
     counts = m[..., 9]
     means = m[..., 6:9] / counts.clamp(min=eps)[..., None]
     scatter = _sym_from6(m[..., :6]) - counts[..., None, None] * means[..., :, None] * means[..., None, :]

@@ -22,6 +22,7 @@ import torch
 
 from torchhand.estimate.mixture import Statistics
 from torchhand.hand.model import HandModel, retract_pose
+from torchhand.layout import JOINTS, NUM_JOINTS, NUM_PARAMS
 from torchhand.so3 import skew
 from torchhand.solver import SolverInfo, gauss_newton
 
@@ -30,6 +31,7 @@ __all__ = [
     "segment_shape",
     "clamp_eigenvalues",
     "rotation_candidates",
+    "allowed_permutations",
     "extract_rotations",
     "exact_m_step",
     "paper_m_step",
@@ -85,7 +87,7 @@ def rotation_candidates(A: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return cand[..., _PROPER.to(A.device), :, :], CANDIDATE_PERMUTATIONS.to(A.device)
 
 
-def _allowed_permutations(shape_eigenvalues: torch.Tensor, perm: torch.Tensor, tie_ratio: float) -> torch.Tensor:
+def allowed_permutations(shape_eigenvalues: torch.Tensor, perm: torch.Tensor, tie_ratio: float) -> torch.Tensor:
     """``(16, 24)`` bool: permutations that only reorder axes the model cannot tell apart by size.
 
     A finger's two radial axes are equal (its long axis is fixed: the model's ``y``); the palm's shortest axis
@@ -132,10 +134,10 @@ def prior_weights(model: HandModel, counts: torch.Tensor, prior_weight: float, s
 def _prior(pose, prior_pose, prior_weight):
     """Residuals ``sqrt(w) (theta - theta_0)`` of a quadratic joint prior; ``prior_weight`` a number or (B, 21)."""
     w = torch.as_tensor(prior_weight, dtype=pose.dtype, device=pose.device).sqrt()
-    w = w.expand(pose.shape[0], 21) if w.dim() < 2 else w
-    r = w * (pose[:, 6:] - prior_pose[:, 6:])
-    J = pose.new_zeros(pose.shape[0], 21, 27)
-    J[:, :, 6:] = torch.diag_embed(w)
+    w = w.expand(pose.shape[0], NUM_JOINTS) if w.dim() < 2 else w
+    r = w * (pose[:, JOINTS] - prior_pose[:, JOINTS])
+    J = pose.new_zeros(pose.shape[0], NUM_JOINTS, NUM_PARAMS)
+    J[:, :, JOINTS] = torch.diag_embed(w)
     return r, J
 
 
@@ -174,7 +176,7 @@ class ExactObjective:
         J_sc = J_sc.transpose(2, 3)  # (B, K, 3 i, 3 a, 27) to match r_sc's (i, a) order
         rp, Jp = _prior(x, self.prior_pose, self.prior_weight)
         r = torch.cat([r_mean.reshape(B, -1), r_sc.reshape(B, -1), rp], -1)
-        J = torch.cat([J_mean.reshape(B, -1, 27), J_sc.reshape(B, -1, 27), Jp], 1)
+        J = torch.cat([J_mean.reshape(B, -1, NUM_PARAMS), J_sc.reshape(B, -1, NUM_PARAMS), Jp], 1)
         return r, J
 
 
@@ -223,7 +225,7 @@ def paper_m_step(
     cov = stats.scatter / counts.clamp(min=1e-9)[..., None, None]
     _, A, _ = clamp_eigenvalues(cov, lam)
     st0 = model.state(pose, check=False)
-    allowed = _allowed_permutations(lam, CANDIDATE_PERMUTATIONS, tie_ratio)
+    allowed = allowed_permutations(lam, CANDIDATE_PERMUTATIONS, tie_ratio)
     R_target = extract_rotations(A, U, st0.T_world_segment[..., :3, :3], allowed)
     m_target = stats.means
     w = (counts / (counts + count_half)).sqrt()  # (B, K)
@@ -241,7 +243,7 @@ def paper_m_step(
         J_rot = J_rot.transpose(2, 3)  # (B, K, 3 i, 3 a, 27)
         rp, Jp = _prior(x, prior_pose, prior_weight)
         r = torch.cat([r_pos.reshape(B, -1), r_rot.reshape(B, -1), rp], -1)
-        J = torch.cat([J_pos.reshape(B, -1, 27), J_rot.reshape(B, -1, 27), Jp], 1)
+        J = torch.cat([J_pos.reshape(B, -1, NUM_PARAMS), J_rot.reshape(B, -1, NUM_PARAMS), Jp], 1)
         return r, J
 
     return gauss_newton(residual, pose, retract_pose, model.lower, model.upper, max_iters=iters, rtol=0.0)

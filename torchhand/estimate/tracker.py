@@ -12,6 +12,7 @@ from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size
 from torchhand.hand.model import HandModel
+from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R
 
 __all__ = ["TrackResult", "track", "predict_constant_velocity"]
 
@@ -37,8 +38,8 @@ class TrackResult:
 def predict_constant_velocity(model: HandModel, prev: torch.Tensor, prev2: torch.Tensor) -> torch.Tensor:
     """Constant-velocity prediction ``(B, 27)`` from the two previous poses; rotation on the manifold."""
     pred = 2 * prev - prev2
-    R1, R2 = so3.exp(prev[:, 3:6]), so3.exp(prev2[:, 3:6])
-    pred[:, 3:6] = so3.log(R1 @ R2.transpose(-1, -2) @ R1)
+    R1, R2 = so3.exp(prev[:, PALM_R]), so3.exp(prev2[:, PALM_R])
+    pred[:, PALM_R] = so3.log(R1 @ R2.transpose(-1, -2) @ R1)
     return model.clamp(pred)
 
 
@@ -73,12 +74,12 @@ def track(
     if (init_pose is None) == (init_keypoints is None):
         raise ValueError("track: give exactly one of init_pose (S, 27) or init_keypoints (S, 21, 3)")
     if init_pose is not None:
-        check_tensor(init_pose, "S 27", "init_pose")
+        check_tensor(init_pose, f"S {NUM_PARAMS}", "init_pose")
         if init_pose.shape[0] != S:
             raise ShapeError(f"init_pose: expected {S} poses (one per sequence), got {init_pose.shape[0]}")
         pose = model.clamp(init_pose.to(points.dtype))
     else:
-        check_tensor(init_keypoints, "S 21 3", "init_keypoints")
+        check_tensor(init_keypoints, f"S {NUM_KEYPOINTS} 3", "init_keypoints")
         if init_keypoints.shape[0] != S:
             raise ShapeError(f"init_keypoints: expected {S} sets, got {init_keypoints.shape[0]}")
         pose = model.fit_keypoints(init_keypoints.to(points.dtype))

@@ -365,7 +365,7 @@ class HandModel(nn.Module):
         weigh the keypoints. An element stops once its RMS keypoint residual is below ``tolerance`` metres (or
         it stops improving). Returns ``pose (..., 27)`` (and a :class:`SolverInfo` with ``return_info``).
         """
-        check_tensor(keypoints, "... 21 3", "keypoints")
+        check_tensor(keypoints, f"... {NUM_KEYPOINTS} 3", "keypoints")
         lead = keypoints.shape[:-2]
         target = keypoints.reshape(-1, NUM_KEYPOINTS, 3)
         if target.dtype != self.dtype:
@@ -381,7 +381,7 @@ class HandModel(nn.Module):
                 raise ModelError(f"init: expected {B} poses to match the keypoints, got {x0.shape[0]}")
         sw = None
         if weights is not None:
-            check_tensor(weights, "... 21", "weights")
+            check_tensor(weights, f"... {NUM_KEYPOINTS}", "weights")
             sw = weights.reshape(B, NUM_KEYPOINTS, 1, 1).clamp(min=0).sqrt()
         M = 3 * NUM_KEYPOINTS
 
