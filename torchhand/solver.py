@@ -65,19 +65,21 @@ class DampingPolicy:
         return torch.where(accept, (damping / self.down).clamp(min=self.floor), damping * self.up)
 
 
-#: :func:`gauss_newton`: exact Gauss-Newton models of the cost it accepts on, and cheap iterations (a few
-#: hundred residuals). Its damping may fall to 1e-9, so near a zero-residual solution it takes the pure
-#: Gauss-Newton step and converges quadratically; it gives up only past 1e8, where even a gradient step of
-#: relative length 1e-8 fails to lower the cost.
+# Two policies, one rule (divide by 3 on accept, multiply by 4 on reject, start at 1e-3); they differ in range.
+#: :func:`gauss_newton` solves least-squares problems to convergence, and its Gauss-Newton model is the exact
+#: local model of the cost it accepts on. Its damping may fall to 1e-9, which restores the speed of the pure
+#: Gauss-Newton step on ill-conditioned problems: with the ECM loop's floor of 1e-7 a least-squares problem whose
+#: ``J^T J`` has a condition number near 1e7 takes more than twice the iterations (``tests/test_solver.py``
+#: shows it). It gives up only past 1e8, where even a gradient step of relative length 1e-8 fails to lower the
+#: cost.
 SOLVER_DAMPING = DampingPolicy(floor=1e-9, cap=1e8)
 
-#: The exact ECM loop: its steps come from the linearised EM surrogate, not from the objective it accepts on
-#: (the observed-data log-posterior, a float32 sum over thousands of voxels), and each iteration costs a full
-#: forward kinematics and E-step. EM converges linearly whatever the damping, so a floor below 1e-7 buys no
-#: speed; near the optimum the gain falls under the rounding noise of the log-posterior and trials are
-#: rejected for noise, so the cap is lower: a frame in that state ends after about 15 rejections from the
-#: initial damping instead of the solver policy's 18 (each one a wasted E-step). The demo's numbers were tuned
-#: with these values; ``tests/test_solver.py`` shows the difference of the cap.
+#: The exact ECM loop's own range. Its steps come from the EM surrogate, which each E-step moves, not from the
+#: objective it accepts on (the observed-data log-posterior), so EM converges linearly whatever the damping and
+#: the range matters little there: tracking the demo's sequences with :data:`SOLVER_DAMPING` gives the same
+#: keypoint errors (within 0.002 mm) with a few tenths of an iteration more or fewer per frame, and
+#: ``tests/test_ecm.py`` checks that both give the same fit. The loop keeps the values it was tuned with,
+#: because its trajectories, and so the demo's numbers, change with them at the level of float noise.
 ECM_DAMPING = DampingPolicy(floor=1e-7, cap=1e6)
 
 
@@ -179,7 +181,8 @@ def lm_update(
 
     An active element accepts the trial when its cost is finite and not above the accepted one; the accepted
     point, cost and cached linearisation move to the trial there. Every active element counts an iteration and
-    the damping follows ``policy``. Convergence is the caller's decision. Returns the new state and the
+    its damping follows ``policy`` (a converged element's is left as it ended). Convergence is the caller's
+    decision. Returns the new state and the
     acceptance flags ``(B,)``.
     """
     active = state.active
@@ -190,7 +193,7 @@ def lm_update(
         x=x,
         x_accepted=torch.where(accept[:, None], x, state.x_accepted),
         cost=torch.where(accept, cost, state.cost),
-        damping=policy.update(state.damping, accept),
+        damping=torch.where(active, policy.update(state.damping, accept), state.damping),
         iterations=state.iterations + active.long(),
         converged=state.converged,
         residual=torch.where(accept[:, None], residual, r_acc),

@@ -26,7 +26,7 @@ from torchhand.estimate.mixture import (
 from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
 from torchhand.hand.model import HandModel, HandState, Jacobians, retract_pose
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
-from torchhand.solver import ECM_DAMPING, LMState, lm_start, lm_step, lm_update
+from torchhand.solver import ECM_DAMPING, DampingPolicy, LMState, lm_start, lm_step, lm_update
 
 __all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "estimate_voxel_size", "WIDE_BASIN"]
 
@@ -68,6 +68,7 @@ class ECMConfig:
             density: blurred segments widen the basin of convergence for far-off starts (``WIDE_BASIN``).
         voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
             from the voxels' spacing, :func:`estimate_voxel_size`).
+        damping: the exact loop's Levenberg-Marquardt damping (:data:`torchhand.solver.ECM_DAMPING`).
     """
 
     method: str = "exact"
@@ -87,6 +88,7 @@ class ECMConfig:
     outlier_cap: float = 1.0
     coarse_to_fine: tuple[float, ...] = ()
     voxel_size: float | torch.Tensor | None = None
+    damping: DampingPolicy = ECM_DAMPING
 
     def __post_init__(self):
         if self.outlier_density not in ("box", "occupied"):
@@ -341,7 +343,7 @@ def _loop_exact(
     accepted trial's sufficient statistics give the exact M-step objective, linearised at the trial with the
     same kinematics; a damped Gauss-Newton step on it proposes the next trial. A rejected trial is retried from
     the last accepted linearisation with more damping, so the objective never decreases. The damping follows
-    :data:`torchhand.solver.ECM_DAMPING`.
+    ``config.damping``.
 
     Converged elements leave the working set: when fewer than ``compact_fraction`` of it are still active, the
     batch is compacted, so a few hard frames do not keep the whole batch iterating. ``done (B,)`` flags the
@@ -360,7 +362,7 @@ def _loop_exact(
     W = (~done).nonzero().squeeze(1)  # the working set: indices into the batch
     frames = frames.select(W)
     state = ExactState(
-        lm_start(pose[W], ECM_DAMPING), log_weights[W], torch.full((len(W),), -math.inf, dtype=dt, device=dev)
+        lm_start(pose[W], config.damping), log_weights[W], torch.full((len(W),), -math.inf, dtype=dt, device=dev)
     )
     for _ in range(config.max_iters if len(W) else 0):
         state, step = _exact_iteration(model, frames, stage, state)
@@ -389,12 +391,12 @@ def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: Exac
     objective_fn = ExactObjective(model, e.stats, frames.prior_pose, e.prior_weights, config.extra_variance)
     r, J = objective_fn(pose, e.kinematics)
     gain = (objective - (-lm.cost)) / frames.n_valid.clamp(min=1)  # per voxel, over the accepted objective
-    lm, accept = lm_update(lm, pose, -objective, r, J, ECM_DAMPING)
+    lm, accept = lm_update(lm, pose, -objective, r, J, config.damping)
     log_weights = torch.where(accept[:, None], e.log_weights, state.log_weights)
     loglik = torch.where(accept, e.loglik, state.loglik)
     step = lm_step(lm, model.lower, model.upper)
     small = step.abs().amax(-1) < config.step_tol
-    lm.converged = lm.converged | (accept & (gain < config.tol) & small) | lm.stalled(ECM_DAMPING)
+    lm.converged = lm.converged | (accept & (gain < config.tol) & small) | lm.stalled(config.damping)
     return ExactState(lm, log_weights, loglik), step
 
 
