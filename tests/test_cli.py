@@ -33,7 +33,7 @@ def test_model_bad_hand_file_is_one_line(capsys, tmp_path):
 def test_simulate_carve_track_round_trip(tmp_path, capsys):
     import torch
 
-    from torchhand.data.io import read_result, read_sequence
+    from torchhand.data import read_result, read_sequence
 
     torch.set_num_threads(1)
     seq = tmp_path / "wave.h5"
@@ -66,7 +66,7 @@ def test_simulate_and_track_errors(tmp_path, capsys):
 
 
 def test_simulate_with_rig_file(tmp_path, capsys):
-    from torchhand.data.io import read_sequence
+    from torchhand.data import read_sequence
     from torchhand.observe.cameras import default_rig
 
     rig = default_rig(3, resolution=48)

@@ -12,10 +12,11 @@ import pytest
 import torch
 
 from torchhand.cli import main
-from torchhand.data.io import write_sequence
+from torchhand.data.sequence import write_sequence
 from torchhand.eval.evaluate import EvalConfig, evaluate
 from torchhand.hand import motions
-from torchhand.observe.simulate import SimulationConfig, simulate_sequence
+from torchhand.observe.simulate import SimulationConfig
+from torchhand.pipeline import simulate_sequence
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SIM = SimulationConfig(voxels="cylinders", cameras=2, resolution=64, voxel_size=0.005)

@@ -1,4 +1,12 @@
-"""Atomic writes: a file the user asked for is either written whole or not touched."""
+"""Atomic writes: a file the user asked for is either written whole or not touched.
+
+The package's one atomic writer. :func:`atomic_path` yields a temporary path ``.NAME.tmp-XXXXXXXX`` beside the
+target (missing folders are created) and renames it onto the target when the block completes; on any error,
+Ctrl-C included, the temporary file is removed and an existing target is left as it was. The file ends up
+with the permissions ``open()`` would give it. :func:`atomic_open` and :func:`atomic_write_text` are its text
+forms (flushed and synced before the rename); HDF5 files use it through :func:`torchhand.data.hdf5.write_file`,
+figures through :func:`torchhand.viz.save_figure`.
+"""
 
 from __future__ import annotations
 
@@ -7,8 +15,9 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TextIO
 
-__all__ = ["atomic_path", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_open", "atomic_write_text"]
 
 
 @contextlib.contextmanager
@@ -31,10 +40,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically."""
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike) -> Iterator[TextIO]:
+    """Yield a text file open for writing (``newline=""``) that becomes ``path`` when the block completes."""
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
-            f.write(text)
+            yield f
             f.flush()
             os.fsync(f.fileno())
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_open(path) as f:
+        f.write(text)

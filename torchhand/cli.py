@@ -11,6 +11,7 @@ import sys
 
 from torchhand import __version__
 from torchhand.errors import TorchhandError
+from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
 
 __all__ = ["main", "build_parser"]
 
@@ -58,10 +59,13 @@ def _run_model(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
-    print(f"hand {info['name']} ({info['side']}): 27 pose parameters, 16 segments, 21 keypoints")
+    print(
+        f"hand {info['name']} ({info['side']}): {NUM_PARAMS} pose parameters, {NUM_SEGMENTS} segments, "
+        f"{NUM_KEYPOINTS} keypoints"
+    )
     print(f"\n{'#':>2}  {'parameter':<16} {'lower':>10} {'upper':>10}  unit")
     for i, p in enumerate(info["parameters"]):
-        unit = "m" if i < 3 else "rad"
+        unit = "m" if i < PALM_T.stop else "rad"
         lo = "-inf" if p["lower"] is None else f"{p['lower']:.4f}"
         hi = "inf" if p["upper"] is None else f"{p['upper']:.4f}"
         print(f"{i:>2}  {p['name']:<16} {lo:>10} {hi:>10}  {unit}")
@@ -124,9 +128,10 @@ def _load_poses(args, model):
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
-    from torchhand.data.io import write_sequence
+    from torchhand.data.sequence import write_sequence
     from torchhand.hand.model import HandModel
-    from torchhand.observe.simulate import SimulationConfig, simulate_sequence
+    from torchhand.observe.simulate import SimulationConfig
+    from torchhand.pipeline import simulate_sequence
 
     model = HandModel.load(args.hand, side=args.side).to(args.device)
     poses = _load_poses(args, model)
@@ -160,18 +165,15 @@ def _add_carve(p: argparse.ArgumentParser) -> None:
 
 
 def _run_carve(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from torchhand.data.io import read_sequence, write_sequence
-    from torchhand.observe.simulate import carve_sequence
+    from torchhand.data.sequence import read_sequence, write_sequence
+    from torchhand.pipeline import with_carved_voxels
 
     seq = read_sequence(args.sequence)
     if seq.silhouettes is None:
         raise CliError(f"{args.sequence} has no /silhouettes to carve")
-    points, mask = carve_sequence(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
-    out = dataclasses.replace(seq, points=points, mask=mask, voxel_size=args.voxel_size, labels=None)
+    out = with_carved_voxels(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
     write_sequence(args.out, out)
-    print(f"wrote {args.out}: {out.num_frames} frames, {mask.sum(1).float().mean():.0f} mean voxels per frame")
+    print(f"wrote {args.out}: {out.num_frames} frames, {out.mask.sum(1).float().mean():.0f} mean voxels per frame")
     return 0
 
 
@@ -196,45 +198,28 @@ def _add_track(p: argparse.ArgumentParser) -> None:
 def _run_track(args: argparse.Namespace) -> int:
     import time
 
-    import torch
-
-    from torchhand.data.io import read_sequence, write_result
-    from torchhand.estimate.ecm import ECMConfig
-    from torchhand.estimate.tracker import track
+    from torchhand.data.result import write_result
+    from torchhand.estimate import ECMConfig, track
+    from torchhand.eval.metrics import mean_keypoint_error
     from torchhand.hand.model import HandModel
-    from torchhand.observe.simulate import carve_sequence
+    from torchhand.pipeline import load_for_tracking, stack_inputs
 
     model = HandModel.load(args.hand, side=args.side).to(args.device)
-    seq = read_sequence(args.sequence)
-    if args.init == "pose" and seq.pose is None:
-        raise CliError(f"{args.sequence} has no /pose for --init pose (try --init keypoints)")
-    if args.init == "keypoints" and seq.keypoints is None:
-        raise CliError(f"{args.sequence} has no /keypoints for --init keypoints")
-    points, mask = seq.points, seq.mask
-    if points is None:
-        points, mask = carve_sequence(seq, args.voxel_size, None, 1, args.device)
-    dev = torch.device(args.device)
-    pts = points.to(dev, model.dtype)[None]
-    msk = mask.to(dev)[None]
-    init = {}
-    if args.init == "pose":
-        init["init_pose"] = seq.pose[:1].to(dev, model.dtype)
-    else:
-        init["init_keypoints"] = seq.keypoints[:1].to(dev, model.dtype)
+    item = load_for_tracking(args.sequence, args.init, args.voxel_size, args.device)
+    points, mask, start = stack_inputs([item], args.init, model.device, model.dtype)
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
     t0 = time.perf_counter()
-    res = track(model, pts, msk, config=cfg, velocity=not args.no_velocity, progress=True, **init)
+    res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, **start)
     dt = time.perf_counter() - t0
     write_result(
-        args.out, res.pose[0].cpu(), res.keypoints[0].cpu(), res.loglik[0].cpu(), res.iterations[0].cpu(),
-        res.converged[0].cpu(),
+        args.out, res,
         {"method": args.method, "hand": model.description.name, "side": model.side, "init": args.init,
          "outliers": int(not args.no_outliers), "source": str(args.sequence)},
     )  # fmt: skip
     T = res.pose.shape[1]
     msg = f"wrote {args.out}: {T} frames in {dt:.2f} s ({T / dt:.1f} frames/s), method {args.method}"
-    if seq.keypoints is not None:
-        err = (res.keypoints[0].cpu() - seq.keypoints.to(res.keypoints.dtype)).norm(dim=-1).mean(-1) * 1e3
+    if item.sequence.keypoints is not None:
+        err = mean_keypoint_error(res.keypoints[0].cpu(), item.sequence.keypoints) * 1e3
         msg += f", mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)"
     print(msg)
     return 0
@@ -308,18 +293,28 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- bench
 def _add_bench(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    # the names of torchhand.bench.runner.SUITES, written out so that --help imports no benchmark code
+    p.add_argument(
+        "--suite",
+        metavar="NAMES",
+        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, or 'all' "
+        "(default: carving, tracking and the Adam baseline)",
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")
-    p.add_argument("--json", metavar="PATH", help="write the results here (default: DIR/bench_<device>.json)")
-    p.add_argument("--out", metavar="DIR", default="out", help="folder of the JSON and the baseline plot")
+    p.add_argument(
+        "--json", metavar="PATH", help="write the results here (default: DIR/bench_<device>.json, with --suite "
+        "DIR/bench_<suites>_<device>.json)"
+    )  # fmt: skip
+    p.add_argument("--out", metavar="DIR", default="out", help="folder of the JSON and the figures")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from torchhand.bench.suite import BenchConfig, run
+    from torchhand.bench.runner import bench, parse_suites
 
-    cfg = BenchConfig.for_device(args.device, quick=args.quick, threads=args.threads)
-    run(cfg, json_path=args.json, out_dir=args.out)
+    suites = parse_suites(args.suite)
+    bench(suites, args.device, quick=args.quick, json_path=args.json, out_dir=args.out, threads=args.threads)
     return 0
 
 

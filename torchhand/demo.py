@@ -8,7 +8,6 @@ visual hull), tracks both with the exact and the paper M-step, prints a table an
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,9 +17,8 @@ from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
 from torchhand.bench.timing import machine_info, print_table
-from torchhand.estimate.ecm import ECMConfig
-from torchhand.estimate.tracker import track
-from torchhand.eval.metrics import summarize
+from torchhand.estimate import ECMConfig, track
+from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME, mean_keypoint_error, summarize
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
 from torchhand.observe.cameras import default_rig
@@ -28,11 +26,12 @@ from torchhand.observe.simulate import SimulationConfig, render_sequence, simula
 
 __all__ = ["DemoConfig", "run_demo"]
 
-PAPER_SECONDS_PER_FRAME = 6.46
-
 
 @dataclass
 class DemoConfig:
+    """Settings of :func:`run_demo`: output folder, device, frames of the wave (5 to 50), voxel edge (m), cameras
+    and their image size (pixels) for the hull, and the M-steps to compare."""
+
     out: str = "demo_out"
     device: str = "cpu"
     frames: int = 50
@@ -105,7 +104,7 @@ def run_demo(config: DemoConfig) -> dict:
             out / "joint_angles.png",
         ),
         "keypoint_error": viz.plot_error_over_time(
-            {f"{v}, {m}": ((r.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1) * 1e3).cpu()
+            {f"{v}, {m}": (mean_keypoint_error(r.keypoints[0], model.keypoints(gt)) * 1e3).cpu()
              for (v, m), r in tracks.items()},
             out / "keypoint_error.png",
         ),
@@ -123,5 +122,4 @@ def run_demo(config: DemoConfig) -> dict:
     }
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, allow_nan=False) + "\n")
     print(f"\nwrote {out / 'results.json'} and figures: " + ", ".join(str(p) for p in figs.values()))
-    assert all(math.isfinite(r["mean_mm"]) for r in rows)
     return results

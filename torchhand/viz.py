@@ -25,8 +25,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from torchhand.atomic import atomic_path
-from torchhand.errors import ShapeError, TorchhandError
-from torchhand.layout import JOINT_NAMES
+from torchhand.errors import ShapeError, TorchhandError, check_shape
+from torchhand.layout import JOINT_NAMES, JOINTS, NUM_JOINTS, NUM_PARAMS
 
 __all__ = [
     "MIDDLE_RING_JOINTS",
@@ -52,12 +52,6 @@ def _np(x, name: str) -> np.ndarray:
         return np.asarray(x)
     except (TypeError, ValueError) as e:
         raise TorchhandError(f"{name}: expected a tensor or an array, got {type(x).__name__}") from e
-
-
-def _shape(arr: np.ndarray, ndims: tuple[int, ...], tail: tuple[int, ...], name: str) -> None:
-    if arr.ndim not in ndims or tuple(arr.shape[arr.ndim - len(tail) :]) != tail:
-        spec = " or ".join("(" + ", ".join(["..."] * (n - len(tail)) + [str(t) for t in tail]) + ")" for n in ndims)
-        raise ShapeError(f"{name}: expected shape {spec}, got {tuple(arr.shape)}")
 
 
 def new_figure(width: float, height: float) -> Figure:
@@ -87,17 +81,20 @@ def _finish(fig: Figure, ax, path, xlabel: str, ylabel: str, title: str | None, 
     return save_figure(fig, path)
 
 
-def _per_frame(x, name: str, tail: tuple[int, ...]) -> list[np.ndarray]:
-    """A list of per-frame arrays from a list, one array ``tail`` or a stack ``(T, *tail)``."""
+def _per_frame(x, name: str, spec: str) -> list[np.ndarray]:
+    """A list of per-frame arrays of shape ``spec`` (e.g. ``"N 3"``) from a list, one frame or a stack ``(T spec)``."""
     if isinstance(x, (list, tuple)):
         out = [_np(v, f"{name}[{i}]") for i, v in enumerate(x)]
         for i, a in enumerate(out):
-            _shape(a, (len(tail),), tail[1:] if tail[0] == -1 else tail, f"{name}[{i}]")
+            check_shape(a, spec, f"{name}[{i}]")
         return out
     a = _np(x, name)
-    fixed = tail[1:] if tail[0] == -1 else tail
-    _shape(a, (len(tail), len(tail) + 1), fixed, name)
-    return [a] if a.ndim == len(tail) else list(a)
+    frame = spec.split()
+    if a.ndim == len(frame) + 1:
+        check_shape(a, ["T", *frame], name)
+        return list(a)
+    check_shape(a, frame, f"{name} (one frame, or T frames)")
+    return [a]
 
 
 # ------------------------------------------------------------------------------------------ ellipsoids
@@ -142,13 +139,13 @@ def plot_ellipsoids(
     Returns:
         ``path``.
     """
-    pts = _per_frame(points, "points", (-1, 3))
-    mus = _per_frame(means, "means", (-1, 3))
-    sig = _per_frame(covariances, "covariances", (-1, 3, 3))
+    pts = _per_frame(points, "points", "N 3")
+    mus = _per_frame(means, "means", "K 3")
+    sig = _per_frame(covariances, "covariances", "K 3 3")
     if mask is None:
         msk = [np.ones(len(p), dtype=bool) for p in pts]
     else:
-        msk = [m.astype(bool) for m in _per_frame(mask, "mask", (-1,))]
+        msk = [m.astype(bool) for m in _per_frame(mask, "mask", "N")]
     T = len(pts)
     if not (len(msk) == len(mus) == len(sig) == T):
         raise ShapeError(
@@ -230,7 +227,7 @@ def plot_joint_angles(
         ``path``.
     """
     truth = _np(true_pose, "true_pose")
-    _shape(truth, (2,), (27,), "true_pose")
+    check_shape(truth, f"T {NUM_PARAMS}", "true_pose")
     est = dict(est_pose) if isinstance(est_pose, Mapping) else {"estimated": est_pose}
     if not est:
         raise TorchhandError("est_pose: expected at least one set of poses")
@@ -239,19 +236,19 @@ def plot_joint_angles(
         if v.shape != truth.shape:
             raise ShapeError(f"est_pose[{k!r}]: expected shape {truth.shape} like true_pose, got {v.shape}")
     idx = [int(j) for j in joint_indices]
-    if not idx or any(not 0 <= j < 21 for j in idx):
-        raise TorchhandError(f"joint_indices: expected indices into the 21 joints, got {idx}")
-    if len(joint_names) != 21:
-        raise TorchhandError(f"joint_names: expected 21 names, got {len(joint_names)}")
+    if not idx or any(not 0 <= j < NUM_JOINTS for j in idx):
+        raise TorchhandError(f"joint_indices: expected indices into the {NUM_JOINTS} joints, got {idx}")
+    if len(joint_names) != NUM_JOINTS:
+        raise TorchhandError(f"joint_names: expected {NUM_JOINTS} names, got {len(joint_names)}")
     cols = max(1, min(columns, len(idx)))
     rows = math.ceil(len(idx) / cols)
     fig = new_figure(3.2 * cols, 2.4 * rows + 0.6)
     t = np.arange(truth.shape[0])
     for i, j in enumerate(idx):
         ax = fig.add_subplot(rows, cols, i + 1)
-        ax.plot(t, np.degrees(truth[:, 6 + j]), "k:", linewidth=1.5, label="true")
+        ax.plot(t, np.degrees(truth[:, JOINTS][:, j]), "k:", linewidth=1.5, label="true")
         for n, (label, v) in enumerate(est.items()):
-            ax.plot(t, np.degrees(v[:, 6 + j]), "-", color=f"C{n}", linewidth=1.2, label=label)
+            ax.plot(t, np.degrees(v[:, JOINTS][:, j]), "-", color=f"C{n}", linewidth=1.2, label=label)
         ax.set_title(joint_names[j], fontsize=9)
         ax.tick_params(labelsize=7)
         if i % cols == 0:
@@ -282,8 +279,7 @@ def plot_error_over_time(
     fig = new_figure(6.4, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     for n, (label, e) in enumerate(series.items()):
-        if e.ndim != 1:
-            raise ShapeError(f"errors[{label!r}]: expected shape (T,), got {e.shape}")
+        check_shape(e, "T", f"errors[{label!r}]")
         ax.plot(np.arange(len(e)), e, "-", color=f"C{n}", linewidth=1.2, label=label)
     ax.set_ylim(bottom=0)
     return _finish(fig, ax, path, "frame", ylabel, title)
@@ -307,8 +303,9 @@ def plot_curve(
         except (TypeError, ValueError) as e:
             raise TorchhandError(f"curves[{label!r}]: expected a pair (thresholds_mm, fractions)") from e
         x, y = _np(x, f"curves[{label!r}][0]"), _np(y, f"curves[{label!r}][1]")
-        if x.ndim != 1 or x.shape != y.shape:
-            raise ShapeError(f"curves[{label!r}]: expected two arrays of shape (M,), got {x.shape} and {y.shape}")
+        sizes: dict[str, int] = {}
+        check_shape(x, "M", f"curves[{label!r}][0] (thresholds)", sizes=sizes)
+        check_shape(y, "M", f"curves[{label!r}][1] (fractions)", sizes=sizes)
         ax.plot(x, y, "-", color=f"C{n}", linewidth=1.5, label=str(label))
     ax.set_ylim(0, 1.02)
     return _finish(fig, ax, path, xlabel, ylabel, title, legend_loc="lower right")
@@ -324,14 +321,12 @@ def plot_success(
 ) -> Path:
     """A convergence-basin plot: success rate ``{label: (P,)}`` in [0, 1] against ``perturbations (P,)``."""
     x = _np(perturbations, "perturbations")
-    if x.ndim != 1:
-        raise ShapeError(f"perturbations: expected shape (P,), got {x.shape}")
+    sizes = check_shape(x, "P", "perturbations")
     series = _series(success, "success")
     fig = new_figure(5.0, 4.0)
     ax = fig.add_subplot(1, 1, 1)
     for n, (label, y) in enumerate(series.items()):
-        if y.shape != x.shape:
-            raise ShapeError(f"success[{label!r}]: expected shape {x.shape} like perturbations, got {y.shape}")
+        check_shape(y, "P", f"success[{label!r}] (one per perturbation)", sizes=dict(sizes))
         ax.plot(x, y, "o-", color=f"C{n}", linewidth=1.2, markersize=4, label=label)
     ax.set_ylim(-0.02, 1.02)
     return _finish(fig, ax, path, xlabel, ylabel, title)

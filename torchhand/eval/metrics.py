@@ -10,6 +10,9 @@ degrees. Shapes: F frames (any leading dims flattened), J = 21 keypoints, D = 27
   each threshold, and its normalised area (AUC).
 - :func:`failure_rate`: the fraction of frames whose mean keypoint error exceeds a threshold.
 - :func:`summarize`: all of the above as a JSON-ready dict.
+
+:func:`mean_keypoint_error` is the package's one mean keypoint error: the CLI, the demo, the evaluation and the
+benchmarks all call it. :data:`PAPER_SECONDS_PER_FRAME` is the paper's speed, the reference of every speed-up.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import NamedTuple
 import torch
 
 from torchhand.errors import ShapeError, TorchhandError, check_tensor
-from torchhand.layout import JOINT_NAMES, KEYPOINT_NAMES
+from torchhand.layout import JOINT_NAMES, JOINTS, KEYPOINT_NAMES, NUM_JOINTS, NUM_KEYPOINTS, NUM_PARAMS
 
 __all__ = [
     "Curve",
@@ -31,7 +34,11 @@ __all__ = [
     "failure_rate",
     "joint_angle_summary",
     "summarize",
+    "PAPER_SECONDS_PER_FRAME",
 ]
+
+#: the paper's tracking time per frame (s; Matlab on a Pentium 4), the reference of every "x paper speed"
+PAPER_SECONDS_PER_FRAME = 6.46
 
 #: thresholds of the worst-keypoint curve: 0 to 50 mm in 1 mm steps (metres)
 DEFAULT_THRESHOLDS = tuple(i * 1e-3 for i in range(51))
@@ -60,7 +67,7 @@ def _common(pred: torch.Tensor, true: torch.Tensor) -> tuple[torch.Tensor, torch
 
 def keypoint_errors(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
     """Euclidean distance of each keypoint: ``pred, true (..., 21, 3)`` -> ``(..., 21)`` (metres)."""
-    _pair(pred, true, "... 21 3", ("pred", "true"))
+    _pair(pred, true, f"... {NUM_KEYPOINTS} 3", ("pred", "true"))
     pred, true = _common(pred, true)
     return torch.linalg.vector_norm(pred - true, dim=-1)
 
@@ -76,12 +83,12 @@ def mean_keypoint_error(pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
 def joint_angle_errors(pred_pose: torch.Tensor, true_pose: torch.Tensor) -> torch.Tensor:
     """Absolute joint-angle differences over the 21 joints: ``pred_pose, true_pose (..., 27)`` -> ``(..., 21)``.
 
-    Radians, in :data:`torchhand.hand.shape.JOINT_NAMES` order (pose entries 6 to 26). Joint angles live within
+    Radians, in :data:`torchhand.layout.JOINT_NAMES` order (pose entries ``JOINTS``, 6 to 26). Joint angles live within
     their limits (less than a turn), so the plain difference is the angle between them; the palm is left out.
     """
-    _pair(pred_pose, true_pose, "... 27", ("pred_pose", "true_pose"))
+    _pair(pred_pose, true_pose, f"... {NUM_PARAMS}", ("pred_pose", "true_pose"))
     pred_pose, true_pose = _common(pred_pose, true_pose)
-    return (pred_pose[..., 6:] - true_pose[..., 6:]).abs()
+    return (pred_pose[..., JOINTS] - true_pose[..., JOINTS]).abs()
 
 
 def _thresholds(thresholds, like: torch.Tensor) -> torch.Tensor:
@@ -107,9 +114,9 @@ def worst_keypoint_curve(errors: torch.Tensor, thresholds=None) -> Curve:
         trapezoidal area under the curve divided by ``thresholds[-1] - thresholds[0]`` (in [0, 1]; 1 = every
         frame's worst keypoint within the smallest threshold). With no frames, fractions and auc are 0.
     """
-    check_tensor(errors, "... 21", "errors")
+    check_tensor(errors, f"... {NUM_KEYPOINTS}", "errors")
     t = _thresholds(thresholds, errors)
-    worst = errors.reshape(-1, 21).to(t.dtype).amax(-1)  # (F,)
+    worst = errors.reshape(-1, NUM_KEYPOINTS).to(t.dtype).amax(-1)  # (F,)
     if worst.numel() == 0:
         fractions = torch.zeros_like(t)
     else:
@@ -123,8 +130,8 @@ def failure_rate(errors: torch.Tensor, threshold: float = 0.020) -> float:
 
     ``errors``: ``(F, 21)`` keypoint errors in metres (leading dims flattened). With no frames, 0.
     """
-    check_tensor(errors, "... 21", "errors")
-    frame = errors.reshape(-1, 21).mean(-1)
+    check_tensor(errors, f"... {NUM_KEYPOINTS}", "errors")
+    frame = errors.reshape(-1, NUM_KEYPOINTS).mean(-1)
     if frame.numel() == 0:
         return 0.0
     return float((frame > threshold).to(torch.float64).mean())
@@ -138,9 +145,9 @@ def joint_angle_summary(
     ``pred_pose, true_pose (F, 27)`` (leading dims flattened). Returns
     ``{"mean_deg": float, "per_joint_deg": {name: float}}``.
     """
-    err = joint_angle_errors(pred_pose, true_pose).reshape(-1, 21).to(torch.float64)
-    if len(names) != 21:
-        raise ShapeError(f"names: expected 21 joint names, got {len(names)}")
+    err = joint_angle_errors(pred_pose, true_pose).reshape(-1, NUM_JOINTS).to(torch.float64)
+    if len(names) != NUM_JOINTS:
+        raise ShapeError(f"names: expected {NUM_JOINTS} joint names, got {len(names)}")
     if err.shape[0] == 0:
         return {"mean_deg": 0.0, "per_joint_deg": dict.fromkeys(names, 0.0)}
     per = torch.rad2deg(err.mean(0)).tolist()
@@ -170,7 +177,7 @@ def summarize(
         ``fractions``} and ``auc`` (:func:`worst_keypoint_curve`); ``failure_rate`` and ``failure_threshold_mm``;
         ``joint_angles`` (:func:`joint_angle_summary`) or None without poses.
     """
-    err = keypoint_errors(pred_keypoints, true_keypoints).reshape(-1, 21).to(torch.float64)
+    err = keypoint_errors(pred_keypoints, true_keypoints).reshape(-1, NUM_KEYPOINTS).to(torch.float64)
     if (pred_pose is None) != (true_pose is None):
         raise TorchhandError("summarize: give both pred_pose and true_pose, or neither")
     F = err.shape[0]
@@ -183,7 +190,7 @@ def summarize(
         "median_mm": float(frame.median()) * mm if F else 0.0,
         "worst_frame_mm": float(frame.max()) * mm if F else 0.0,
         "max_mm": float(err.max()) * mm if F else 0.0,
-        "per_keypoint_mm": dict(zip(KEYPOINT_NAMES, (err.mean(0) * mm).tolist() if F else [0.0] * 21)),
+        "per_keypoint_mm": dict(zip(KEYPOINT_NAMES, (err.mean(0) * mm).tolist() if F else [0.0] * NUM_KEYPOINTS)),
         "curve": {"thresholds_mm": (curve.thresholds * mm).tolist(), "fractions": curve.fractions.tolist()},
         "auc": curve.auc,
         "failure_rate": failure_rate(err, failure_threshold),
@@ -191,7 +198,7 @@ def summarize(
         "joint_angles": None,
     }
     if pred_pose is not None:
-        n = pred_pose.numel() // 27
+        n = pred_pose.numel() // NUM_PARAMS
         if n != F:
             raise ShapeError(f"pred_pose: expected {F} frames like the keypoints, got {n}")
         out["joint_angles"] = joint_angle_summary(pred_pose, true_pose)

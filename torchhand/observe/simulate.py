@@ -1,7 +1,8 @@
 """Simulated observations of a posed hand: filled-cylinder voxels, silhouettes from a rig, visual hulls.
 
 The voxel simulator and the renderer use the same solids (the model's cylinders, plus an optional forearm
-cylinder below the palm), so voxel and silhouette data agree.
+cylinder below the palm), so voxel and silhouette data agree. Everything here returns tensors; the sequence
+file of a simulation is built by :func:`torchhand.pipeline.simulate_sequence`.
 """
 
 from __future__ import annotations
@@ -11,9 +12,9 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from torchhand.data.io import Sequence
-from torchhand.errors import ObservationError, TorchhandError
+from torchhand.errors import TorchhandError
 from torchhand.hand.model import HandModel
+from torchhand.layout import PALM_T
 from torchhand.observe import morphology, render, voxels
 from torchhand.observe.cameras import Cameras, check_visibility, default_rig
 from torchhand.observe.grid import Grid
@@ -23,10 +24,11 @@ __all__ = [
     "SimulationConfig",
     "solids",
     "simulate_voxels",
+    "voxel_noise",
     "render_sequence",
     "visual_hull",
-    "carve_sequence",
-    "simulate_sequence",
+    "Observations",
+    "simulate_observations",
 ]
 
 
@@ -98,10 +100,13 @@ def simulate_voxels(model: HandModel, poses: torch.Tensor, config: SimulationCon
     g = torch.Generator(device=poses.device).manual_seed(config.seed)
     start, end, radius, labels = solids(model, poses, config.wrist)
     pts, mask, lab = voxels.fill_cylinders(start, end, radius, labels, config.voxel_size)
-    return _voxel_noise(pts, mask, lab, config, g)
+    return voxel_noise(pts, mask, lab, config, g)
 
 
-def _voxel_noise(pts, mask, lab, config, g):
+def voxel_noise(
+    pts: torch.Tensor, mask: torch.Tensor, lab: torch.Tensor, config: SimulationConfig, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The configured voxel noise (drop, jitter, outliers, in that order) on ``(T, N, ...)`` voxel sets."""
     if config.drop > 0:
         pts, mask, lab = voxels.drop_voxels(pts, mask, lab, config.drop, generator=g)
     if config.jitter > 0:
@@ -163,40 +168,44 @@ def visual_hull(
         p, m = occupancy_to_points(occ, grid)
         pts.append(p)
         masks.append(m)
-    N = max(p.shape[1] for p in pts)
-    points = torch.cat([torch.nn.functional.pad(p, (0, 0, 0, N - p.shape[1])) for p in pts])
-    mask = torch.cat([torch.nn.functional.pad(m, (0, N - m.shape[1])) for m in masks])
+    points = voxels.pad_stack([frame for p in pts for frame in p], 0.0)
+    mask = voxels.pad_stack([frame for m in masks for frame in m], False)
     return points.to(silhouettes.device), mask, grid
 
 
-def carve_sequence(
-    seq: Sequence, voxel_size: float = 0.003, min_cameras: int | None = None, dilate: int = 1, device="cpu"
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Visual-hull voxels ``points (T, N, 3)`` float32 and ``mask (T, N)`` (on the CPU) of a sequence's
-    silhouettes and cameras (see :func:`visual_hull`)."""
-    if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
-        raise ObservationError("the sequence has no silhouettes to carve")
-    cams = Cameras(seq.cameras_K, seq.cameras_T_cam_world, tuple(int(v) for v in seq.image_size)).to(device=device)
-    points, mask, _ = visual_hull(seq.silhouettes.to(device), cams, voxel_size, min_cameras, dilate)
-    return points.float().cpu(), mask.cpu()
+@dataclass
+class Observations:
+    """Simulated observations of ``T`` posed frames, on the poses' device.
+
+    Attributes:
+        cameras: the rig (``C`` cameras). silhouettes: ``(T, C, H, W)`` bool, or None.
+        points: ``(T, N, 3)`` voxel centres, mask: ``(T, N)`` bool, labels: ``(T, N)`` long segment index or -1
+            (None for a hull, whose voxels carry no segment); all None for ``voxels="none"``.
+    """
+
+    cameras: Cameras
+    silhouettes: torch.Tensor | None
+    points: torch.Tensor | None
+    mask: torch.Tensor | None
+    labels: torch.Tensor | None
 
 
-def simulate_sequence(
+def simulate_observations(
     model: HandModel,
     poses: torch.Tensor,
     config: SimulationConfig | None = None,
     cameras: Cameras | None = None,
     render_silhouettes: bool = True,
-) -> Sequence:
-    """A complete sequence (see :mod:`torchhand.data.io`): cameras, silhouettes, voxels, ground truth.
+) -> Observations:
+    """Everything a rig and a voxel sensor would see of ``poses (T, 27)``, with the configured noise.
 
-    ``cameras`` default to :func:`default_rig` around the palm centre of the first frame. Voxels are the
-    filled cylinders (``voxels="cylinders"``), the visual hull carved from the silhouettes (``"hull"``) or
-    absent (``"none"``).
+    ``cameras`` default to :func:`default_rig` around the mean palm centre of the poses. Voxels are the filled
+    cylinders (``voxels="cylinders"``), the visual hull carved from the silhouettes (``"hull"``) or absent
+    (``"none"``); silhouettes are returned when ``render_silhouettes`` (they are rendered for a hull anyway).
     """
     config = config or SimulationConfig()
     if cameras is None:
-        centre = poses[:, :3].mean(0).detach().cpu().double()
+        centre = poses[:, PALM_T].mean(0).detach().cpu().double()
         cameras = default_rig(config.cameras, config.distance, config.resolution, center=centre)
     sil = None
     if render_silhouettes or config.voxels == "hull":
@@ -211,20 +220,6 @@ def simulate_sequence(
         )  # fmt: skip
         g = torch.Generator(device=poses.device).manual_seed(config.seed + 2)
         labels = torch.full(mask.shape, -1, dtype=torch.long, device=mask.device)
-        points, mask, labels = _voxel_noise(points, mask, labels, config, g)
+        points, mask, labels = voxel_noise(points, mask, labels, config, g)
         labels = None
-    cpu = {"device": "cpu"}
-    return Sequence(
-        cameras_K=cameras.K.float().cpu(),
-        cameras_T_cam_world=cameras.T_cam_world.float().cpu(),
-        image_size=torch.tensor(cameras.image_size),
-        silhouettes=None if sil is None or not render_silhouettes else sil.to(torch.uint8).cpu(),
-        points=None if points is None else points.float().to(**cpu),
-        mask=None if mask is None else mask.cpu(),
-        voxel_size=config.voxel_size if points is not None else None,
-        labels=None if labels is None else labels.cpu(),
-        pose=poses.float().cpu(),
-        keypoints=model.keypoints(poses).float().cpu(),
-        param_names=list(model.param_names),
-        meta={"hand": model.description.name, "side": model.side, "voxels": config.voxels},
-    )
+    return Observations(cameras, sil if render_silhouettes else None, points, mask, labels)

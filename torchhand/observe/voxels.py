@@ -12,6 +12,9 @@ by a ``torch.Generator``:
 - :func:`add_outliers` scatters clutter points (label -1) in each frame's bounding box,
 - :func:`drop_voxels` removes a missing part (a ball) or drops voxels independently.
 
+:func:`pad_stack` is the package's one padding helper: it stacks ragged voxel sets (or sequences of them) into
+the padded layout below.
+
 :func:`segment_moments` gives the per-label sample mean and covariance of a voxel set, and
 :func:`cylinder_moments` the analytic covariance of a uniformly filled cylinder, so that voxel moments can be
 compared with the Gaussian shapes of the hand model.
@@ -22,6 +25,8 @@ zero points and label -1, and the functions here return the valid voxels of each
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import torch
 
@@ -35,6 +40,7 @@ from torchhand.errors import (
 )
 
 __all__ = [
+    "pad_stack",
     "fill_cylinders",
     "jitter",
     "add_outliers",
@@ -42,6 +48,40 @@ __all__ = [
     "segment_moments",
     "cylinder_moments",
 ]
+
+
+def pad_stack(
+    tensors: Sequence[torch.Tensor],
+    value: float | bool = 0,
+    ragged: int = 1,
+    min_size: Sequence[int] = (),
+) -> torch.Tensor:
+    """Stack tensors along a new first dim, padding their first ``ragged`` dims at the end with ``value``.
+
+    The padded sizes are the largest of the inputs (and at least ``min_size``, one entry per ragged dim); the
+    other dims must agree. Voxel sets of several frames, ``points (N_b, 3)`` -> ``(B, N, 3)`` with
+    ``mask (N_b,)`` -> ``(B, N)`` padded False; sequences ``(T_s, N_s, 3)`` with ``ragged=2`` -> ``(S, T, N, 3)``.
+    The result has the dtype and device of the first tensor.
+
+    Raises:
+        ShapeError: for no tensors, tensors of different dims, or different sizes outside the ragged dims.
+    """
+    if len(tensors) == 0:
+        raise ShapeError("pad_stack: expected at least one tensor, got none")
+    first = tensors[0]
+    for i, x in enumerate(tensors):
+        if x.ndim != first.ndim or x.ndim < ragged or x.shape[ragged:] != first.shape[ragged:]:
+            raise ShapeError(
+                f"pad_stack: tensor {i} has shape {tuple(x.shape)}, tensor 0 {tuple(first.shape)}: "
+                f"only the first {ragged} dim(s) may differ"
+            )
+    floor = list(min_size) + [0] * (ragged - len(min_size))
+    sizes = [max([floor[d]] + [int(x.shape[d]) for x in tensors]) for d in range(ragged)]
+    out = first.new_full((len(tensors), *sizes, *first.shape[ragged:]), value)
+    for i, x in enumerate(tensors):
+        out[(i, *(slice(0, n) for n in x.shape[:ragged]))] = x
+    return out
+
 
 # Voxel centres within this fraction of a voxel outside a cylinder's surface still count as inside, so that
 # centres lying exactly on a surface (axis-aligned cylinders that start on a grid point) are counted the same

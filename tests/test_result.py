@@ -1,0 +1,96 @@
+"""Tests of torchhand.data.result: round trip of a TrackResult of one sequence, validation of data and files."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from tests.sequence_helpers import listing, one_sequence, write_valid
+from torchhand.data.result import read_result, write_result
+from torchhand.errors import FileFormatError
+
+
+def test_result_round_trip(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    T = 5
+    loglik = torch.randn(1, T, generator=g)
+    loglik[0, 3] = -torch.inf  # a failed frame
+    res = one_sequence(
+        T,
+        pose=torch.randn(1, T, 27, generator=g),
+        keypoints=torch.randn(1, T, 21, 3, generator=g),
+        loglik=loglik,
+        iterations=torch.tensor([[3, 7, 12, 50, 4]]),  # int64 in, int32 on file
+        converged=torch.tensor([[True, True, False, False, True]]),
+    )
+    attrs = {"method": "ecm", "hand": "right", "sequence": "seq.h5", "tol": 1e-4, "max_iter": 50}
+    write_result(tmp_path / "r.h5", res, attrs)
+    back = read_result(tmp_path / "r.h5")
+    for name in ("pose", "keypoints", "loglik", "converged"):
+        x = getattr(res, name)[0]
+        assert back[name].dtype == x.dtype and torch.equal(back[name], x), name
+    assert back["iterations"].dtype == torch.int32 and torch.equal(back["iterations"].long(), res.iterations[0])
+    assert back["attrs"] == attrs
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert f.attrs["format"] == "torchhand.result" and f["pose"].chunks == (1, 27)
+        assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged"}
+
+
+def test_result_of_a_real_track_call(tmp_path, model32):
+    from torchhand.estimate import track
+    from torchhand.observe.simulate import SimulationConfig, simulate_voxels
+
+    truth = model32.rest_pose(2)
+    points, mask, _ = simulate_voxels(model32, truth, SimulationConfig(voxel_size=0.006))
+    res = track(model32, points[None].repeat(2, 1, 1, 1), mask[None].repeat(2, 1, 1), init_pose=truth[:1].repeat(2, 1))
+    write_result(tmp_path / "r.h5", res.sequence(1), {"method": "exact", "hand": "default"})
+    back = read_result(tmp_path / "r.h5")
+    assert torch.equal(back["pose"], res.pose[1].float()) and torch.equal(back["converged"], res.converged[1])
+    with pytest.raises(FileFormatError, match="S = 1"):
+        write_result(tmp_path / "two.h5", res, {"method": "exact", "hand": "default"})
+    assert listing(tmp_path) == ["r.h5"]
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [
+        ({"loglik": torch.tensor([[0.0, float("nan"), 0.0]])}, "loglik.*NaN"),
+        ({"iterations": torch.zeros(1, 3)}, "iterations.*integer"),
+        ({"iterations": torch.tensor([[1, -1, 2]])}, "iterations.*non-negative"),
+        ({"converged": torch.ones(1, 4, dtype=torch.bool)}, "converged.*T = 3"),
+        ({"pose": torch.zeros(1, 3, 26)}, r"pose: expected shape \(T 27\)"),
+        ({"pose": torch.zeros(3, 27)}, "one sequence"),
+        ({"keypoints": None}, "keypoints: expected a tensor"),
+    ],
+)
+def test_write_result_rejects_bad_data(tmp_path, override, match):
+    with pytest.raises(FileFormatError, match=match):
+        write_result(tmp_path / "r.h5", one_sequence(3, **override), {"method": "ecm", "hand": "h"})
+    assert listing(tmp_path) == []
+
+
+def test_write_result_rejects_bad_attrs(tmp_path):
+    for attrs, match in (
+        ({"method": "ecm"}, "hand"),
+        ([("method", "m")], "dict"),
+        ({"method": "m", "hand": "h", "format": "x"}, "reserved"),
+    ):
+        with pytest.raises(FileFormatError, match=match):
+            write_result(tmp_path / "r.h5", one_sequence(), attrs)
+    assert listing(tmp_path) == []
+
+
+def test_read_result_rejects_other_files(tmp_path):
+    write_valid(tmp_path / "s.h5")
+    with pytest.raises(FileFormatError, match="'format' is 'torchhand.sequence'"):
+        read_result(tmp_path / "s.h5")
+    write_result(tmp_path / "r.h5", one_sequence(2), {"method": "m", "hand": "h"})
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        del f["iterations"]
+        f.create_dataset("iterations", data=np.zeros(2, np.int64))
+    with pytest.raises(FileFormatError, match="/iterations: expected dtype int32"):
+        read_result(tmp_path / "r.h5")
+    with pytest.raises(FileNotFoundError):
+        read_result(tmp_path / "missing.h5")
