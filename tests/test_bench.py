@@ -1,56 +1,144 @@
+"""The benchmark framework: structure and values of every suite's result, the CLI, the timing helpers.
+
+Benchmarks are scripts, not timed tests: nothing here compares a time against a threshold; times are only
+checked to be finite and positive, and derived numbers to agree with the ones they come from.
+"""
+
+import ast
 import json
+import math
+from pathlib import Path
 
 import pytest
 import torch
 
-from torchhand.bench.suite import BenchConfig, ChamferFit, benchmark_frames
+import torchhand.bench
+from torchhand.bench import runner
+from torchhand.bench.accuracy import AccuracyBenchConfig
+from torchhand.bench.baseline import ChamferFit
+from torchhand.bench.ecm import EcmBenchConfig
+from torchhand.bench.model import ModelBenchConfig
+from torchhand.bench.observe import ObserveBenchConfig
+from torchhand.bench.startup import REFERENCE, StartupBenchConfig
+from torchhand.bench.timing import (
+    QUICK_TIMING,
+    TimingConfig,
+    jsonable,
+    machine_info,
+    measure,
+    print_table,
+    time_fn,
+    write_json,
+)
+from torchhand.bench.workloads import RandomFrames, benchmark_frames
 from torchhand.cli import main
-from torchhand.errors import TorchhandError
+from torchhand.errors import DeviceError, TorchhandError
 from torchhand.hand.model import HandModel
+from torchhand.layout import JOINTS
 
 from .conftest import random_poses
 
-
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    """One ``torchhand bench --quick`` run, in-process; its exit code, JSON and output folder."""
-    out = tmp_path_factory.mktemp("bench")
-    path = out / "x.json"
-    rc = main(["bench", "--quick", "--json", str(path), "--out", str(out), "--threads", "1"])
-    return rc, json.loads(path.read_text()), out
+MACHINE_KEYS = ("torchhand", "commit", "python", "torch", "kornia", "pytorch_kinematics", "cores", "torch_threads")
 
 
-def _positive(rows, keys):
+def _strict_json(path: Path) -> dict:
+    """Parse ``path`` rejecting NaN / Infinity (``write_json`` writes strict JSON)."""
+
+    def bad(c):
+        raise AssertionError(f"non-finite number {c} in {path}")
+
+    return json.loads(path.read_text(), parse_constant=bad)
+
+
+def _times(rows, keys):
+    """Every ``key`` of every row is a finite positive number."""
+    assert rows
     for r in rows:
         for k in keys:
-            assert isinstance(r[k], (int, float)) and r[k] > 0, (k, r)
+            v = r[k]
+            assert isinstance(v, (int, float)) and math.isfinite(v) and v > 0, (k, r)
 
 
-def test_quick_bench_json_structure(quick_run):
-    rc, res, out = quick_run
+def _check_suite_record(res: dict, name: str) -> None:
+    cal = res["calibration_ms"]
+    assert cal["before"] > 0 and cal["after"] > 0 and cal["ratio"] == pytest.approx(cal["after"] / cal["before"])
+    assert res["wall_s"] > 0 and isinstance(res["config"], dict) and res["config"]["device"] == "cpu", name
+
+
+# ---------------------------------------------------------------------------------------------- runs
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    """``torchhand bench --quick`` (no --suite), in-process: exit code, JSON, output folder."""
+    out = tmp_path_factory.mktemp("bench")
+    rc = main(["bench", "--quick", "--out", str(out), "--threads", "1"])
+    return rc, _strict_json(out / "bench_cpu.json"), out
+
+
+TINY_TIMING = TimingConfig(budget_s=0.05, min_repeats=1, max_repeats=2)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """The suites and workloads the default run leaves out, at tiny settings, through ``run_suites``."""
+    out = tmp_path_factory.mktemp("suites")
+    common = {"timing": TINY_TIMING, "quick": True, "out_dir": str(out)}
+    configs = {
+        "model": ModelBenchConfig(batches=(1, 4), **common),
+        "observe": ObserveBenchConfig(cameras=3, resolution=64, pipeline_batches=(1, 2), pipeline_grid=16,
+                                      carve_batches=(1, 2), carve_grids=(16, 24), **common),
+        "ecm": EcmBenchConfig(workloads=("sequences",), sequences=2, sequence_frames=2, sequence_voxel_size=0.006,
+                              sequence_timing=TINY_TIMING, **common),
+        "accuracy": AccuracyBenchConfig(frames=3, voxel_size=0.005, hull_cameras=(4,), basin_trials=2,
+                                        basin_scales=(0.5,), **common),
+        "startup": StartupBenchConfig(repeats=1, warmup=0, commands=("import torchhand",), probe_modules=False,
+                                      **common),
+    }  # fmt: skip
+    path = out / "all.json"
+    runner.run_suites(configs, json_path=path, threads=1, show=False)
+    return _strict_json(path), out
+
+
+def test_default_run_keeps_carving_tracking_and_baseline(default_run):
+    rc, res, out = default_run
     assert rc == 0
-    assert (out / "bench_cpu_baseline.png").stat().st_size > 0
-    m = res["machine"]
-    for k in ("commit", "torch", "kornia", "pytorch_kinematics", "python", "cores", "torch_threads"):
-        assert k in m
-    assert m["torch_threads"] == 1 and torch.get_num_threads() >= 1
-    assert res["device"] == "cpu" and res["quick"] is True
-    assert all(v > 0 for v in res["calibration_ms_before_after"])
-    keys = ["batch", "ms_per_frame", "frames_per_s", "voxels_per_frame"]
-    assert [r["batch"] for r in res["carving"]] == [1, 8]
-    _positive(res["carving"], keys + ["occupied_per_frame"])
-    for r in res["carving"]:
+    assert res["suites_run"] == ["observe", "ecm", "baseline"] and res["quick"] is True and res["device"] == "cpu"
+    obs, ecm, base = (res["suites"][n] for n in res["suites_run"])
+    assert "pipeline" not in obs and "sequences" not in ecm  # only what `torchhand bench` always ran
+    for name in res["suites_run"]:
+        _check_suite_record(res["suites"][name], name)
+    assert [r["batch"] for r in obs["carving"]] == [1, 8]
+    _times(obs["carving"], ["ms_per_frame", "frames_per_s", "call_ms", "occupied_per_frame"])
+    for r in obs["carving"]:
         assert r["frames_per_s"] == pytest.approx(1e3 / r["ms_per_frame"])
-    _positive(res["tracking"], keys + ["iterations_mean"])
-    assert {r["method"] for r in res["tracking"]} == {"exact", "paper"}
-
-
-def test_quick_bench_accuracy_and_baseline(quick_run):
-    _, res, _ = quick_run
-    for r in res["tracking"]:
+        assert r["call_ms"] == pytest.approx(r["ms_per_frame"] * r["batch"])
+        assert r["occupied_per_frame"] < r["voxels_per_frame"] == 32**3
+    _times(ecm["tracking"], ["ms_per_frame", "frames_per_s", "iterations_mean", "voxels_per_frame"])
+    assert {r["method"] for r in ecm["tracking"]} == {"exact", "paper"}
+    for r in ecm["tracking"]:
         if r["method"] == "exact":
             assert r["kp_err_mm"] < 3.0 and r["kp_err_mm"] < r["init_err_mm"]
-    b = res["baseline"]
+    side = ecm["tracking_side_by_side"]  # quick: exact at batches 1 and 8, paper at 1, both at 5 mm
+    assert [(r["voxel_size_mm"], r["batch"]) for r in side] == [(5.0, 1)]
+    exact, paper = (
+        next(r for r in ecm["tracking"] if r["method"] == m and r["batch"] == 1) for m in ("exact", "paper")
+    )
+    assert side[0]["paper/exact"] == pytest.approx(paper["ms_per_frame"] / exact["ms_per_frame"])
+    assert ecm["targets"]["5_batch64_ge_300fps"] is None and ecm["targets"]["5_gpu_ge_50000fps"].startswith("not")
+    assert base["plot"] == str(out / "bench_cpu_baseline.png") and Path(base["plot"]).stat().st_size > 1000
+
+
+def test_default_run_records_the_machine(default_run):
+    _, res, _ = default_run
+    m = res["machine"]
+    for k in MACHINE_KEYS:
+        assert m[k] not in (None, ""), k
+    assert m["torch"] == torch.__version__ and m["torch_threads"] == 1  # the run's --threads, restored after
+    assert isinstance(m["cores"], int) and 1 <= m["cores_usable"] <= m["cores"]
+    assert m["device"] == "cpu" and isinstance(m["dirty"], (bool, type(None)))
+
+
+def test_default_run_baseline(default_run):
+    b = default_run[1]["suites"]["baseline"]
     assert b["target_mm"] >= 2.0 and b["target_mm"] >= 1.1 * b["ecm"]["final_kp_err_mm"] - 1e-9
     assert b["ecm"]["time_to_target_s"] > 0 and b["ecm"]["final_kp_err_mm"] < 3.0
     adam = b["adam"]
@@ -58,13 +146,209 @@ def test_quick_bench_accuracy_and_baseline(quick_run):
         assert adam["status"] == "reached" and adam["time_to_target_s"] > 0
     else:
         assert adam["status"] == "not reached" and adam["time_to_target_s"] is None
-    assert adam["steps"] >= 1 and adam["ms_per_step"] > 0
+    assert 1 <= adam["steps"] <= 60 and adam["ms_per_step"] > 0  # quick budget: 60 steps
     run = b["adam_runs"][0]
     times = [c["time_s"] for c in run["curve"]]
     assert times == sorted(times) and run["curve"][0]["kp_err_mm"] == pytest.approx(b["init_err_mm"])
     assert sum(r["target"] for r in b["table"]) == 1
+    curve = b["ecm"]["curve"]
+    assert [c["max_iters"] for c in curve] == [0, 2, 30] and curve[-1]["kp_err_mm"] < curve[0]["kp_err_mm"]
 
 
+def test_every_suite_writes_its_record(tiny_run):
+    res, _ = tiny_run
+    assert list(res["suites"]) == res["suites_run"] == [n for n in runner.SUITES if n != "baseline"]
+    for name, r in res["suites"].items():
+        _check_suite_record(r, name)
+    assert all(res["machine"][k] not in (None, "") for k in MACHINE_KEYS)
+
+
+def test_model_suite(tiny_run):
+    m = tiny_run[0]["suites"]["model"]
+    assert [r["batch"] for r in m["rows"]] == [1, 4]
+    _times(m["rows"], ["keypoints_ms", "kp+jacobian_ms", "fit_keypoints_ms", "repeats", "ik_iters_mean"])
+    for r in m["rows"]:
+        assert r["ik_frac_below_0.5mm"] == 1.0 and r["ik_err_mm_median"] < 0.1  # IK of reachable targets
+    assert set(m["targets"].values()) == {None}  # stated for 1024 poses, not run here
+
+
+def test_observe_suite(tiny_run):
+    o = tiny_run[0]["suites"]["observe"]
+    tasks = [r["task"] for r in o["pipeline"]]
+    assert tasks == ["project_grid"] + ["render", "carve(dilate=0)", "carve(dilate=1)"] * 2
+    _times(o["pipeline"], ["ms_per_frame", "ms_per_frame_min", "call_ms", "repeats"])
+    assert [(r["grid"], r["batch"]) for r in o["carving"]] == [(16, 1), (16, 2), (24, 1), (24, 2)]
+    for r in o["carving"]:
+        assert 0 < r["occupied_per_frame"] < r["voxels_per_frame"] == r["grid"] ** 3
+        assert r["ms_per_frame_min"] <= r["ms_per_frame"]
+
+
+def test_ecm_suite(tiny_run):
+    e = tiny_run[0]["suites"]["ecm"]
+    assert "tracking" not in e
+    assert [(r["method"], r["sequences"]) for r in e["sequences"]] == [("exact", 2), ("exact", 1), ("paper", 2),
+                                                                       ("paper", 1)]  # fmt: skip
+    _times(e["sequences"], ["frames_per_s", "ms_per_frame", "iterations", "voxels_per_frame"])
+    for r in e["sequences"]:
+        assert r["frames"] == 2 * r["sequences"] and r["kp_mean_mm"] < 6.0
+        assert r["speedup_vs_paper"] == pytest.approx(e["paper_seconds_per_frame"] / (r["ms_per_frame"] * 1e-3))
+    assert [r["sequences"] for r in e["sequences_side_by_side"]] == [2, 1]
+    assert e["targets"]["5_batch64_ge_300fps"] is None and isinstance(e["targets"]["5_single_le_20ms"], bool)
+
+
+def test_accuracy_suite(tiny_run):
+    a, out = tiny_run[0]["suites"]["accuracy"], tiny_run[1]
+    exact = next(r for r in a["wave_cylinders"] if r["method"] == "exact")
+    assert exact["kp_mean_mm"] < 2.0 and exact["kp_mean_mm"] <= exact["kp_worst_frame_mm"] < 5.0
+    assert exact["angle_mean_deg"] < 3.0 and exact["static_drift_deg"] >= 0
+    for r in a["wave_hull"]:
+        assert 0.2 < r["hull_iou"] <= 1 and r["hull_contains"] > 0.95 and r["kp_mean_mm"] < 15.0
+    rows = a["wave_outliers_wrist"]
+    assert {(r["method"], r["outlier_component"]) for r in rows} == {(m, o) for m in ("exact", "paper")
+                                                                     for o in (True, False)}  # fmt: skip
+    for r in a["basin"]["rows"]:
+        assert 0 <= r["success_rate"] <= 1 and r["max_joint_deg"] == pytest.approx(20 * r["scale"])
+    assert a["targets"]["2_hull8_mean_le_5mm"] is None  # no 8-camera rig in this run
+    assert all(v is None or isinstance(v, bool) for v in a["targets"].values())
+    assert a["basin_plot"] == str(out / "bench_cpu_basin.png") and Path(a["basin_plot"]).stat().st_size > 1000
+
+
+def test_startup_suite(tiny_run):
+    s = tiny_run[0]["suites"]["startup"]
+    rows = {r["command"]: r for r in s["rows"]}
+    assert list(rows) == [REFERENCE, "import torchhand"] and s["repeats"] == 1
+    _times(s["rows"], ["median_s", "min_s", "max_s", "ratio_to_torch"])
+    assert rows[REFERENCE]["minus_torch_s"] == 0 and rows[REFERENCE]["ratio_to_torch"] == 1
+    r = rows["import torchhand"]
+    assert r["minus_torch_s"] == pytest.approx(r["times_s"][0] - rows[REFERENCE]["times_s"][0])
+    assert list(s["targets"]) == ["import torchhand - import torch <= 1 s"]
+    assert s["passed"] == all(s["targets"].values()) and s["heavy_modules_loaded"] == {}
+
+
+@pytest.mark.slow
+def test_startup_suite_from_the_cli(tmp_path, capsys):
+    assert main(["bench", "--suite", "startup", "--quick", "--out", str(tmp_path)]) == 0
+    s = _strict_json(tmp_path / "bench_startup_cpu.json")["suites"]["startup"]
+    assert [r["command"] for r in s["rows"]][:4] == ["python -c pass", REFERENCE, "import torchhand",
+                                                    "python -m torchhand --help"]  # fmt: skip
+    assert all(len(r["times_s"]) == 3 for r in s["rows"])
+    assert set(s["heavy_modules_loaded"]) == {"import torchhand", "torchhand --help"}
+    assert "minus_torch_s" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+def test_parse_suites():
+    assert runner.parse_suites(None) is None
+    assert runner.parse_suites("ecm, model,ecm") == ("ecm", "model")
+    assert runner.parse_suites("all") == tuple(runner.SUITES)
+    for bad in ("", " , ", "model,nope"):
+        with pytest.raises(TorchhandError):
+            runner.parse_suites(bad)
+
+
+@pytest.mark.parametrize("args", [["--suite", "nope"], ["--suite", ","], ["--suite", "model", "--device", "tpu"]])
+def test_bad_bench_arguments_give_one_line_errors(args, capsys, tmp_path):
+    assert main(["bench", *args, "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("torchhand bench: error:") and err.count("\n") == 1
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error without CUDA")
+def test_cuda_without_cuda_is_a_one_line_error(capsys):
+    assert main(["bench", "--quick", "--device", "cuda"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("torchhand bench: error:") and "CUDA" in err and err.count("\n") == 1
+
+
+def test_help_names_every_suite(capsys):
+    with pytest.raises(SystemExit):
+        main(["bench", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "among " + ", ".join(runner.SUITES) + ", or 'all'" in text
+
+
+def test_plans_and_paths():
+    plan = runner.suite_configs(None, quick=True)
+    assert list(plan) == list(runner.DEFAULT_RUN)
+    assert plan["observe"].workloads == ("carving",) and plan["ecm"].workloads == ("tracking",)
+    assert all(c.quick and c.timing == QUICK_TIMING for c in plan.values())
+    full = runner.suite_configs(("ecm",))["ecm"]
+    assert full.workloads == ("tracking", "sequences") and full.sequences == 64 and not full.quick
+    assert runner.default_json_path(None, "cpu", "o") == Path("o/bench_cpu.json")
+    assert runner.default_json_path(("model", "ecm"), "cpu", "o") == Path("o/bench_model-ecm_cpu.json")
+    assert runner.default_json_path(tuple(runner.SUITES), "cpu", "o") == Path("o/bench_all_cpu.json")
+    assert torchhand.bench.SUITES is runner.SUITES  # lazy package export
+
+
+def test_bad_settings_raise_typed_errors():
+    bad = [
+        lambda: EcmBenchConfig(track_batches=(0,)),
+        lambda: EcmBenchConfig(voxel_sizes=(-0.003,)),
+        lambda: ObserveBenchConfig(workloads=("nope",)),
+        lambda: ModelBenchConfig(batches=(1.5,)),
+        lambda: AccuracyBenchConfig(frames=2),
+        lambda: StartupBenchConfig(commands=("import numpy",)),
+        lambda: TimingConfig(min_repeats=3, max_repeats=2),
+        lambda: runner.run_suites({"model": EcmBenchConfig()}),
+        lambda: runner.run_suites({}),
+    ]
+    for make in bad:
+        with pytest.raises(TorchhandError):
+            make()
+    with pytest.raises(DeviceError):
+        ModelBenchConfig.for_device("tpu")
+
+
+# ---------------------------------------------------------------------------------------------- method
+def test_measure_warms_up_and_fits_repeats_to_the_budget():
+    calls = []
+
+    def fn():
+        calls.append(1)
+        return len(calls)
+
+    out, t = measure(fn, "cpu", TimingConfig(budget_s=10.0, min_repeats=2, max_repeats=4, warmup=2))
+    assert out == 1 and t["repeats"] == 4 and len(calls) == 2 + 4  # a fast fn gets max_repeats
+    assert 0 < t["min"] <= t["median"] <= t["max"] and t["iqr"] >= 0
+    calls.clear()
+    t = time_fn(fn, repeats=3, warmup=1)
+    assert len(calls) == 4 and t["repeats"] == 3
+
+
+def test_json_is_strict_and_atomic(tmp_path):
+    path = tmp_path / "sub" / "r.json"
+    payload = {"a": float("nan"), "b": (1, torch.tensor([2.0, float("inf")])), "c": torch.float32}
+    assert jsonable(payload) == {"a": None, "b": [1, [2.0, None]], "c": "torch.float32"}
+    write_json(path, payload)
+    data = _strict_json(path)
+    assert data["a"] is None and data["machine"]["torch"] == torch.__version__
+    assert [p.name for p in path.parent.iterdir()] == ["r.json"]  # no temporary file left
+
+
+def test_print_table(capsys):
+    print_table([{"a": 1.23456, "b": None}, {"a": 2, "b": "x"}], ["a", "b"], title="T")
+    assert capsys.readouterr().out.splitlines() == ["T", "a      b", "-----  -", "1.235  -", "2      x"]
+
+
+def test_machine_info_for_demo_and_eval():
+    m = machine_info("cpu")
+    assert m["device"] == "cpu" and m["python"].count(".") == 2 and m["kornia"] and m["pytorch_kinematics"]
+
+
+def test_no_pyplot_in_bench():
+    """Figures go through torchhand.viz (an Agg canvas): no pyplot, no backend switch (private names: test_package)."""
+    for path in Path(torchhand.bench.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                assert "pyplot" not in (node.module or "") and all("pyplot" not in a.name for a in node.names)
+            elif isinstance(node, ast.Import):
+                assert not any("pyplot" in a.name for a in node.names), path.name
+            elif isinstance(node, ast.Attribute) and node.attr == "use":
+                assert getattr(node.value, "id", None) != "matplotlib", path.name
+
+
+# ---------------------------------------------------------------------------------------------- workloads
 def test_chamfer_points_follow_the_model(model32):
     """Fast path (chain FK + palm transform) == reference (the model's segment frames); rest pose round trip."""
     fit = ChamferFit(model32, voxel_size=0.004)
@@ -92,19 +376,8 @@ def test_chamfer_loss_is_lowest_near_the_truth():
 def test_frames_are_seeded_and_perturbed():
     model = HandModel()
     a = benchmark_frames(model, 3, 0.005, seed=2)
-    b = benchmark_frames(model, 3, 0.004, seed=2)
+    b = RandomFrames(seed=2).make(model, 3, 0.004)
     assert torch.equal(a.truth, b.truth) and torch.equal(a.init, b.init)
     assert a.points.shape[1] < b.points.shape[1]  # finer voxels, more of them
-    assert ((a.init - a.truth)[:, 6:].abs().amax(-1) > 0.05).all()
+    assert ((a.init - a.truth)[:, JOINTS].abs().amax(-1) > 0.05).all()
     assert ((a.init >= model.lower) & (a.init <= model.upper)).all()
-
-
-def test_bad_settings_raise_typed_errors(capsys):
-    with pytest.raises(TorchhandError):
-        BenchConfig(track_batches=(0,))
-    with pytest.raises(TorchhandError):
-        BenchConfig(voxel_sizes=(-0.003,))
-    if not torch.cuda.is_available():
-        assert main(["bench", "--quick", "--device", "cuda"]) == 1
-        err = capsys.readouterr().err
-        assert err.startswith("torchhand bench: error:") and err.count("\n") == 1

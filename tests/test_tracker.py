@@ -1,0 +1,114 @@
+import pytest
+import torch
+
+from torchhand import so3
+from torchhand.estimate.ecm import ECMConfig
+from torchhand.estimate.tracker import predict_constant_velocity, track
+from torchhand.hand import motions
+from torchhand.hand.model import HandModel
+from torchhand.layout import JOINTS, NUM_JOINTS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
+from torchhand.observe import voxels
+
+
+@pytest.fixture(scope="module")
+def model():
+    return HandModel(dtype=torch.float64)
+
+
+def _frames(model, pose, voxel_size=0.004):
+    s, e, r, seg = model.cylinders(pose)
+    return voxels.fill_cylinders(s, e, r, seg, voxel_size)
+
+
+def _constant_velocity_poses(model, n=4, seed=0):
+    """Three poses of a constant-velocity motion per element: translation and joint angles step by ``v``, the
+    palm rotation by the same world rotation ``Delta`` (``R_t = Delta^t R_0``)."""
+    g = torch.Generator().manual_seed(seed)
+    mid = 0.5 * (model.lower[JOINTS] + model.upper[JOINTS])
+    span = model.upper[JOINTS] - model.lower[JOINTS]
+    p0 = model.rest_pose(n)
+    p0[:, PALM_T] = 0.1 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    p0[:, PALM_R] = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    p0[:, JOINTS] = mid + 0.1 * span * (2 * torch.rand(n, NUM_JOINTS, generator=g, dtype=torch.float64) - 1)
+    v = torch.zeros(n, NUM_PARAMS, dtype=torch.float64)
+    v[:, PALM_T] = 0.01 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    v[:, JOINTS] = 0.1 * span * (2 * torch.rand(n, NUM_JOINTS, generator=g, dtype=torch.float64) - 1)
+    delta = so3.exp(0.4 * torch.randn(n, 3, generator=g, dtype=torch.float64))
+    poses = [p0]
+    for _ in range(2):
+        p = poses[-1] + v
+        p[:, PALM_R] = so3.log(delta @ so3.exp(poses[-1][:, PALM_R]))
+        poses.append(p)
+    return poses
+
+
+def test_predict_constant_velocity_known_answer(model):
+    p0, p1, p2 = _constant_velocity_poses(model)
+    pred = predict_constant_velocity(model, p1, p0)
+    assert pred.shape == p2.shape
+    assert torch.allclose(pred[:, PALM_T], p2[:, PALM_T], atol=1e-12)
+    assert torch.allclose(pred[:, JOINTS], p2[:, JOINTS], atol=1e-12)
+    # the rotation continues on the manifold: R_2 = Delta^2 R_0
+    assert torch.allclose(so3.exp(pred[:, PALM_R]), so3.exp(p2[:, PALM_R]), atol=1e-10)
+    # which extrapolating the axis-angle vectors would not give
+    naive = 2 * p1[:, PALM_R] - p0[:, PALM_R]
+    assert ((so3.exp(naive) - so3.exp(p2[:, PALM_R])).abs().amax((-1, -2)) > 1e-3).all()
+    # inputs untouched
+    p0b, p1b, _ = _constant_velocity_poses(model)
+    assert torch.equal(p0, p0b) and torch.equal(p1, p1b)
+
+
+def test_predict_constant_velocity_keeps_joint_limits(model):
+    p0, p1, _ = _constant_velocity_poses(model, n=2, seed=1)
+    p1 = p1.clone()
+    p0 = p0.clone()
+    p1[:, JOINTS] = model.upper[JOINTS]  # moving towards the upper limits: the prediction would pass them
+    p0[:, JOINTS] = model.upper[JOINTS] - 0.2
+    pred = predict_constant_velocity(model, p1, p0)
+    assert torch.equal(pred[:, JOINTS], model.upper[JOINTS].expand(2, -1))
+    # the palm is not limited
+    assert torch.allclose(pred[:, PALM_T], 2 * p1[:, PALM_T] - p0[:, PALM_T], atol=1e-12)
+    # at rest (two equal poses) the prediction is the pose itself
+    assert torch.allclose(predict_constant_velocity(model, p1, p1), model.clamp(p1), atol=1e-12)
+
+
+def test_track_short_sequences_padded(model):
+    gt = motions.wave(model, 50)[:10]
+    pts, mask, _ = _frames(model, gt)
+    # two sequences: the second is the first shifted, with its last two frames missing (padding)
+    pts2 = torch.stack([pts, pts + 0.01])
+    mask2 = torch.stack([mask, mask.clone()])
+    mask2[1, -2:] = False
+    init = torch.stack([gt[0], gt[0]])
+    init[1, PALM_T] += 0.01
+    res = track(model, pts2, mask2, init_pose=init)
+    assert res.pose.shape == (2, 10, NUM_PARAMS) and res.keypoints.shape == (2, 10, NUM_KEYPOINTS, 3)
+    assert res.empty[1, -2:].all() and not res.empty[0].any()
+    assert torch.equal(res.pose[1, -1], res.pose[1, -3])
+    err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean()
+    assert err < 0.002
+    single = track(model, pts[None], mask[None], init_pose=gt[:1])
+    assert torch.allclose(single.pose[0], res.pose[0], atol=1e-6)
+
+
+def test_track_from_keypoints(model):
+    gt = motions.wave(model, 50)[:4]
+    pts, mask, _ = _frames(model, gt)
+    res = track(model, pts[None], mask[None], init_keypoints=model.keypoints(gt[:1]), velocity=True)
+    assert (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean() < 0.002
+    with pytest.raises(ValueError):
+        track(model, pts[None], mask[None])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_wave_end_to_end(method):
+    model = HandModel()
+    gt = motions.wave(model, 50)
+    pts, mask, _ = _frames(model, gt, 0.003)
+    # each method with its protocol: the paper's warm start (previous estimate) for the paper's M-step
+    cfg = ECMConfig(method=method)
+    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=cfg, velocity=method == "exact")
+    err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    assert err.mean() < (0.002 if method == "exact" else 0.003)
+    assert err.max() < 0.005
