@@ -4,15 +4,20 @@ import torch
 
 from torchhand.estimate.mixture import (
     e_step,
+    e_step_kn,
     log_gaussians,
+    log_gaussians_kn,
     outlier_log_density,
     sufficient_statistics,
+    sufficient_statistics_kn,
     update_log_weights,
+    voxel_features,
 )
+from torchhand.layout import NUM_COMPONENTS, NUM_SEGMENTS
 from torchhand.so3 import exp
 
 
-def _setup(B=2, N=30, K=16, seed=0):
+def _setup(B=2, N=30, K=NUM_SEGMENTS, seed=0):
     g = torch.Generator().manual_seed(seed)
     pts = torch.randn(B, N, 3, generator=g, dtype=torch.float64) * 0.05
     means = torch.randn(B, K, 3, generator=g, dtype=torch.float64) * 0.05
@@ -81,10 +86,58 @@ def test_sufficient_statistics_against_naive():
 
 
 def test_weights_floor_and_normalise():
-    counts = torch.tensor([[100.0, 0.0, 50.0, 0.0]])
-    lw = update_log_weights(counts, torch.tensor([0.05, 0.05, 0.05, 0.05]))
-    w = lw.exp()
-    assert torch.allclose(w.sum(), torch.tensor(1.0)) and (w >= 0.04).all()
+    counts = torch.tensor([[100.0, 0.0, 50.0, 0.0]], dtype=torch.float64)
+    w = update_log_weights(counts, torch.tensor([0.05, 0.05, 0.05, 0.05], dtype=torch.float64)).exp()
+    # shares (2/3, 0, 1/3, 0), raised to the floor (2/3, 0.05, 1/3, 0.05), renormalised by their sum 1.1: the
+    # floor after renormalisation is 0.05 / 1.1
+    expected = torch.tensor([[2 / 3, 0.05, 1 / 3, 0.05]], dtype=torch.float64) / 1.1
+    assert torch.allclose(w, expected, rtol=1e-12, atol=0)
+    assert torch.allclose(w.sum(), torch.tensor(1.0, dtype=torch.float64), rtol=1e-12)
+    assert torch.allclose(w.min(), torch.tensor(0.05 / 1.1, dtype=torch.float64), rtol=1e-12)
+    # counts above the floor keep their ratio
+    assert torch.allclose(w[0, 0] / w[0, 2], torch.tensor(2.0, dtype=torch.float64), rtol=1e-12)
+
+
+def test_outlier_cap_bounds_the_last_weight():
+    g = torch.Generator().manual_seed(5)
+    counts = torch.rand(64, NUM_COMPONENTS, generator=g, dtype=torch.float64) * 10
+    counts[:, -1] *= torch.logspace(-2, 3, 64, dtype=torch.float64)  # from no clutter to mostly clutter
+    floor = torch.full((NUM_COMPONENTS,), 0.01, dtype=torch.float64)
+    for cap in (0.3, 0.1, 0.02):
+        w = update_log_weights(counts, floor, cap).exp()
+        assert (w[:, -1] <= cap * (1 + 1e-12)).all()
+        assert torch.allclose(w.sum(-1), torch.ones(64, dtype=torch.float64), rtol=1e-12)
+        # below the cap, the outlier weight is the same as without one
+        free = update_log_weights(counts, floor).exp()
+        below = free[:, -1] < 0.5 * cap
+        assert below.any() and torch.allclose(w[below], free[below], rtol=1e-12)
+        assert (free[:, -1] > cap).any()
+
+
+def test_kernels_are_the_public_functions_in_the_kn_layout():
+    pts, mask, means, covs, lw = _setup()
+    P, logdet = torch.linalg.inv(covs), torch.logdet(covs)
+    olog = outlier_log_density(pts, mask)
+    feats = voxel_features(pts)
+    assert feats.shape == (2, 30, 10)
+    assert torch.equal(feats[..., 6:9], pts) and (feats[..., 9] == 1).all()
+    assert torch.allclose(feats[..., :3], pts**2) and torch.allclose(feats[..., 3], pts[..., 0] * pts[..., 1])
+    logp = log_gaussians_kn(feats, means, P, logdet)
+    assert logp.shape == (2, NUM_SEGMENTS, 30)
+    assert torch.equal(logp.transpose(1, 2), log_gaussians(pts, means, P, logdet))
+    weighted = log_gaussians_kn(feats, means, P, logdet, lw[:, :NUM_SEGMENTS])
+    assert torch.allclose(weighted, logp + lw[:, :NUM_SEGMENTS, None], atol=1e-10)
+    resp_kn, resp_out, ll_kn = e_step_kn(feats, mask, means, P, logdet, lw, olog)
+    resp, ll = e_step(pts, mask, means, P, logdet, lw, olog)
+    assert resp_kn.shape == (2, NUM_SEGMENTS, 30) and resp_out.shape == (2, 30)
+    assert torch.equal(resp[..., :NUM_SEGMENTS], resp_kn.transpose(1, 2)) and torch.equal(resp[..., -1], resp_out)
+    assert torch.equal(ll, ll_kn)
+    no_out = e_step_kn(feats, mask, means, P, logdet, torch.log_softmax(lw[:, :NUM_SEGMENTS], -1))
+    assert no_out[1] is None
+    st_kn = sufficient_statistics_kn(feats, resp_kn)
+    st = sufficient_statistics(pts, resp)
+    for a, b in ((st.counts, st_kn.counts), (st.means, st_kn.means), (st.scatter, st_kn.scatter)):
+        assert torch.equal(a, b)
 
 
 def test_outlier_density_is_bounding_box():

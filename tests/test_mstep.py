@@ -2,14 +2,16 @@ import torch
 
 from torchhand.estimate.mixture import Statistics
 from torchhand.estimate.mstep import (
-    _allowed_permutations,
+    allowed_permutations,
     clamp_eigenvalues,
     exact_m_step,
     extract_rotations,
+    prior_weights,
     rotation_candidates,
     segment_shape,
 )
 from torchhand.hand.model import retract_pose
+from torchhand.layout import JOINTS, NUM_JOINTS, NUM_PARAMS, NUM_SEGMENTS
 from torchhand.so3 import exp
 
 from .conftest import random_poses
@@ -51,9 +53,9 @@ def test_disambiguation_recovers_known_rotation(model64):
     g = torch.Generator().manual_seed(2)
     A = A * torch.where(torch.rand(*A.shape[:-2], 1, 3, generator=g) < 0.5, -1.0, 1.0).double()
     near = p.clone()
-    near[:, 6:] = model64.clamp(p + 0.1 * torch.randn(3, 27, generator=g, dtype=torch.float64))[:, 6:]
+    near[:, JOINTS] = model64.clamp(p + 0.1 * torch.randn(3, NUM_PARAMS, generator=g, dtype=torch.float64))[:, JOINTS]
     R_near = model64.segment_frames(near)[..., :3, :3]
-    allowed = _allowed_permutations(lam, rotation_candidates(A[:1, :1])[1], 1.5)
+    allowed = allowed_permutations(lam, rotation_candidates(A[:1, :1])[1], 1.5)
     R = extract_rotations(A, U, R_near, allowed)
     # fingers: the roll about the long axis is not observable from a cylinder, so compare long axes (y) and,
     # for the palm (distinct sizes), the whole rotation
@@ -79,7 +81,7 @@ def test_exact_m_step_gradient_matches_autograd(model64):
     p = random_poses(model64, 2, seed=9)
     g = torch.Generator().manual_seed(4)
     points = torch.randn(2, 40, 3, generator=g, dtype=torch.float64) * 0.03 + p[:, None, :3]
-    resp = torch.softmax(torch.randn(2, 40, 16, generator=g, dtype=torch.float64), -1)
+    resp = torch.softmax(torch.randn(2, 40, NUM_SEGMENTS, generator=g, dtype=torch.float64), -1)
     stats = _stats_from_points(points, resp)
     lam, U = segment_shape(model64)
     captured = {}
@@ -106,6 +108,32 @@ def test_exact_m_step_gradient_matches_autograd(model64):
         q = torch.einsum("bnki,bkij,bnkj->bnk", d, P, d)
         return 0.5 * (resp * q).sum()
 
-    delta = torch.zeros(2, 27, dtype=torch.float64, requires_grad=True)
+    delta = torch.zeros(2, NUM_PARAMS, dtype=torch.float64, requires_grad=True)
     (grad_auto,) = torch.autograd.grad(nll(delta), delta)
     assert torch.allclose(grad_ls, grad_auto, rtol=1e-7, atol=1e-7 * grad_auto.abs().max())
+
+
+def test_prior_weights_support_missing_segments(model64):
+    """A joint whose segment has no voxels gets the support weight for every voxel its volume share predicts
+    below half; a joint of a well-supported segment only ``prior_weight``."""
+    share = model64.segment_volumes / model64.segment_volumes.sum()
+    counts = 1000 * share.expand(2, -1).clone()  # exactly the expected counts
+    counts[1, 6] = 0.0  # frame 1: no voxels on segment 6
+    counts[1, 9] = 0.3 * 1000 * share[9]  # ... and segment 9 with 30% of its share (of the original total)
+    w = prior_weights(model64, counts, prior_weight=1.0, support_weight=10.0)
+    assert w.shape == (2, NUM_JOINTS)
+    assert torch.equal(w[0], torch.ones(NUM_JOINTS, dtype=torch.float64))
+    expected = 0.5 * share * counts[1].sum()  # half the voxels the share predicts, of the frame's total
+    missing = (expected - counts[1]).clamp(min=0)
+    for j in range(NUM_JOINTS):
+        seg = int(model64.joint_segment[j])
+        if seg in (6, 9):
+            assert torch.allclose(w[1, j], 1.0 + 10.0 * missing[seg], rtol=1e-12)
+            assert w[1, j] > 1.0
+        else:
+            assert w[1, j] == 1.0
+    assert {int(s) for s in model64.joint_segment} >= {6, 9}  # both segments have a joint
+    # a segment with more than half its share is normal (partial views, hull bulges): no extra pull
+    counts[1, 6] = 0.6 * 1000 * share[6]
+    counts[1, 9] = 1000 * share[9]
+    assert torch.equal(prior_weights(model64, counts, 1.0, 10.0)[1], torch.ones(NUM_JOINTS, dtype=torch.float64))
