@@ -2,14 +2,26 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from torchhand.cli import main
 
 
-def test_help_and_version(capsys):
-    r = subprocess.run([sys.executable, "-m", "torchhand", "--help"], capture_output=True, text=True)
-    assert r.returncode == 0 and "model" in r.stdout
-    r = subprocess.run([sys.executable, "-m", "torchhand", "--version"], capture_output=True, text=True)
-    assert r.returncode == 0 and "torchhand" in r.stdout
+def test_entry_point_help_imports_no_heavy_dependency():
+    """The one subprocess test: the module entry point runs, and ``--help`` stays light."""
+    r = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "torchhand", "--help"], capture_output=True, text=True
+    )
+    assert r.returncode == 0 and all(c in r.stdout for c in ("model", "simulate", "carve", "track", "eval", "demo"))
+    imported = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in r.stderr.splitlines() if "|" in line}
+    assert not imported & {"h5py", "kornia", "matplotlib", "pytorch_kinematics"}
+
+
+def test_version_and_no_command(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0 and capsys.readouterr().out.startswith("torchhand ")
+    assert main([]) == 2 and "COMMAND" in capsys.readouterr().out
 
 
 def test_model_table_and_json(capsys, tmp_path):
@@ -62,6 +74,20 @@ def test_simulate_and_track_errors(tmp_path, capsys):
     assert main(["track", str(bad), "--out", str(tmp_path / "r.h5")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("torchhand track: error:") and err.count("\n") == 1
+    assert not (tmp_path / "r.h5").exists()
+
+
+def test_track_without_the_start_it_needs(tmp_path, capsys):
+    import dataclasses
+
+    from tests.sequence_helpers import make_sequence
+    from torchhand.data import write_sequence
+
+    write_sequence(tmp_path / "s.h5", dataclasses.replace(make_sequence(), pose=None, param_names=None))
+    assert main(["track", str(tmp_path / "s.h5"), "--out", str(tmp_path / "r.h5")]) == 1
+    err = capsys.readouterr().err
+    why = "no /pose ground truth for init 'pose' (try init 'keypoints')"
+    assert err == f"torchhand track: error: {tmp_path / 's.h5'}: {why}\n"
     assert not (tmp_path / "r.h5").exists()
 
 

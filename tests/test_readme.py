@@ -1,4 +1,4 @@
-"""The README's Python examples run as written."""
+"""The README's Python examples run as written and print what they claim."""
 
 import re
 from pathlib import Path
@@ -8,11 +8,25 @@ import pytest
 README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
 EXAMPLES = dict(re.findall(r"<!-- example: (\w+) -->\n```python\n(.*?)```", README, flags=re.S))
 
+# what each example prints, and the bound its number must stay below: a new example needs an entry here
+CHECKS = {
+    "api": (r"mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
+    "files": (r"carved: mean keypoint error ([0-9.]+) mm", 10.0),  # mm, a 4-camera hull of 96 px images
+    "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
+}
+
 
 def test_readme_has_examples():
-    assert "model" in EXAMPLES
+    assert {"api", "files", "model"} <= EXAMPLES.keys()
 
 
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
-def test_readme_example_runs(name, capsys):
+def test_readme_example_runs(name, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # examples that write files write them here
     exec(compile(EXAMPLES[name], f"README:{name}", "exec"), {})
+    out = capsys.readouterr().out
+    assert name in CHECKS, f"README example {name!r}: say in CHECKS what it prints"
+    pattern, bound = CHECKS[name]
+    found = re.search(pattern, out)
+    assert found, f"README example {name!r} printed {out!r}"
+    assert float(found.group(1)) < bound
