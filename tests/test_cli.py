@@ -46,6 +46,7 @@ def test_simulate_carve_track_round_trip(tmp_path, capsys):
     import torch
 
     from torchhand.data import read_result, read_sequence
+    from torchhand.eval.metrics import mean_keypoint_error
 
     torch.set_num_threads(1)
     seq = tmp_path / "wave.h5"
@@ -59,11 +60,11 @@ def test_simulate_carve_track_round_trip(tmp_path, capsys):
     res = tmp_path / "res.h5"
     assert main(["track", str(seq), "--out", str(res), "--init", "keypoints"]) == 0
     out = capsys.readouterr().out
-    assert "mean keypoint error" in out
     r = read_result(res)
     assert r["pose"].shape == (5, 27) and r["attrs"]["method"] == "exact"
-    err = (r["keypoints"] - s.keypoints).norm(dim=-1).mean()
-    assert err < 0.003
+    err = mean_keypoint_error(r["keypoints"], s.keypoints) * 1e3  # (T,) mm
+    assert err.mean() < 3.0
+    assert f"mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)" in out
 
 
 def test_simulate_and_track_errors(tmp_path, capsys):

@@ -3,9 +3,8 @@ import json
 import pytest
 import torch
 
+from tests.test_viz import assert_line_across, assert_png
 from torchhand.cli import main
-
-PNG = b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.slow
@@ -23,8 +22,9 @@ def test_demo_reduced(tmp_path, capsys):
     for r in res["rows"]:
         assert r["frames_per_s"] > 0 and r["em_iters"] >= 1
     for name in ("ellipsoids", "joint_angles", "keypoint_error"):
-        data = (tmp_path / f"{name}.png").read_bytes()
-        assert data.startswith(PNG) and len(data) > 1000
+        img = assert_png(tmp_path / f"{name}.png", tmp_path)
+    for colour in ("C0", "C1", "C2", "C3"):  # the four variant/method lines of the error over time
+        assert_line_across(img, colour)
 
 
 def test_demo_bad_arguments(capsys):
