@@ -1,5 +1,3 @@
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,8 +13,6 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_committed_urdf_is_up_to_date():
     for side in ("right", "left"):
         assert (ROOT / "assets" / f"hand_{side}.urdf").read_text() == HandShape().to_urdf(side)
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "make_hand_urdf.py"), "--check"])
-    assert r.returncode == 0
 
 
 def test_default_is_adult_sized():

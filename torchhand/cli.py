@@ -324,7 +324,12 @@ COMMANDS = [
     ("simulate", "simulate a sequence: motion, cameras, silhouettes, voxels -> SEQ.h5", _add_simulate, _run_simulate),
     ("carve", "add visual-hull voxels carved from a sequence's silhouettes", _add_carve, _run_carve),
     ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
-    ("bench", "benchmark carving and ECM tracking against batch size, beside an Adam baseline", _add_bench, _run_bench),
+    (
+        "bench",
+        "benchmark suites: model, observe, ecm, accuracy, baseline, startup (tables and JSON)",
+        _add_bench,
+        _run_bench,
+    ),
     ("eval", "track many sequence files and score them against ground truth -> REPORT_DIR", _add_eval, _run_eval),
 ]
 

@@ -37,10 +37,10 @@ from torchhand.bench.timing import (
     print_targets,
 )
 from torchhand.bench.workloads import RandomFrames, keypoint_error_mm
-from torchhand.demo import PAPER_SECONDS_PER_FRAME
 from torchhand.errors import TorchhandError
 from torchhand.estimate.ecm import ECMConfig, ecm
 from torchhand.estimate.tracker import track
+from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_PARAMS

@@ -1,6 +1,7 @@
 """The estimator: the mixture's E-step, the constrained M-steps, the ECM loop and the tracker.
 
-Works on tensors (``points (B, N, 3)`` + ``mask (B, N)``); knows nothing of cameras or files.
+Works on tensors (``points (B, N, 3)`` + ``mask (B, N)``); knows nothing of cameras or files. The ECM function
+is ``torchhand.ecm`` (or ``torchhand.estimate.ecm.ecm``): here ``ecm`` names its module.
 """
 
 from __future__ import annotations
@@ -13,14 +14,13 @@ _LAZY = {
     "ECMConfig": "torchhand.estimate.ecm",
     "ECMInfo": "torchhand.estimate.ecm",
     "WIDE_BASIN": "torchhand.estimate.ecm",
-    "ecm": "torchhand.estimate.ecm",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
-    from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+    from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo
     from torchhand.estimate.tracker import TrackResult, track
 
 __all__ = list(_LAZY)
