@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
+from torchhand.errors import DTypeError, ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.mixture import (
     Statistics,
     e_step_kn,
@@ -28,7 +28,16 @@ from torchhand.hand.model import HandModel, HandState, Jacobians, retract_pose
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
 from torchhand.solver import ECM_DAMPING, DampingPolicy, LMState, lm_start, lm_step, lm_update
 
-__all__ = ["ECMConfig", "ECMInfo", "ecm", "initial_log_weights", "estimate_voxel_size", "WIDE_BASIN"]
+__all__ = [
+    "ECMConfig",
+    "ECMInfo",
+    "ecm",
+    "initial_log_weights",
+    "check_model_dtype",
+    "estimate_voxel_size",
+    "expected_voxels",
+    "WIDE_BASIN",
+]
 
 #: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
 WIDE_BASIN = (1e-4, 2.5e-5)
@@ -69,6 +78,15 @@ class ECMConfig:
         voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
             from the voxels' spacing, :func:`estimate_voxel_size`).
         damping: the exact loop's Levenberg-Marquardt damping (:data:`torchhand.solver.ECM_DAMPING`).
+        sparse_fraction: a frame with voxels is ``sparse`` when it has fewer than this fraction of the voxels
+            the hand's volume predicts at the voxel size (:func:`expected_voxels`, the voxel size from
+            ``voxel_size`` or :func:`estimate_voxel_size`); 0 switches the flag off. Visual hulls hold more voxels
+            than the hand (about 1.7x in the demo), partial views fewer (0.5x with half of them dropped, 0.1x with
+            90%), and jitter makes the spacing estimate small, which raises the prediction up to 5x for a 2 mm
+            jitter on 3 mm voxels: the default 0.02 (about 180 voxels of 3 mm for the default hand) leaves all
+            of these fitted and flags a frame of a few dozen voxels. A sparse frame is not fitted: like an empty
+            one it keeps its starting pose (a few voxels do not determine 27 parameters, and a fit to them moves
+            the hand centimetres and claims convergence), reported ``converged=False``.
     """
 
     method: str = "exact"
@@ -89,6 +107,7 @@ class ECMConfig:
     coarse_to_fine: tuple[float, ...] = ()
     voxel_size: float | torch.Tensor | None = None
     damping: DampingPolicy = ECM_DAMPING
+    sparse_fraction: float = 0.02
 
     def __post_init__(self):
         if self.outlier_density not in ("box", "occupied"):
@@ -99,14 +118,39 @@ class ECMConfig:
 
 @dataclass
 class ECMInfo:
-    """Per-frame outcome, all ``(B, ...)`` tensors: iterations, final log-likelihood, converged flags,
-    empty-frame flags and the mixing weights ``(B, K)`` (K = 17 with the outlier component)."""
+    """Per-frame outcome of :func:`ecm`, all ``(B, ...)`` tensors.
+
+    Attributes:
+        iterations: ``(B,)`` EM iterations, all stages together.
+        loglik: ``(B,)`` the final log-likelihood (0 for a frame not fitted: empty or sparse).
+        converged: ``(B,)`` bool (False for a frame not fitted).
+        empty: ``(B,)`` bool, the frame has no voxels (it keeps its starting pose).
+        sparse: ``(B,)`` bool, the frame has voxels, but far fewer than the hand's volume predicts
+            (``ECMConfig.sparse_fraction``): it keeps its starting pose too. An empty frame is ``empty``, not
+            ``sparse``.
+        weights: ``(B, K)`` the mixing weights (K = 17 with the outlier component).
+    """
 
     iterations: torch.Tensor
     loglik: torch.Tensor
     converged: torch.Tensor
     empty: torch.Tensor
+    sparse: torch.Tensor
     weights: torch.Tensor
+
+
+def check_model_dtype(model: HandModel, **tensors: torch.Tensor) -> None:
+    """Raise :class:`~torchhand.errors.DTypeError` unless every tensor (given by name) has the model's dtype.
+
+    The estimator computes in the model's dtype and casts nothing: float64 points with a float32 model (or the
+    reverse) are an error that names both dtypes; convert one side (``model.to(dtype)`` or ``x.to(model.dtype)``).
+    """
+    for name, x in tensors.items():
+        if x.dtype != model.dtype:
+            raise DTypeError(
+                f"{name}: expected {model.dtype} like the model, got {x.dtype} "
+                f"(convert one side: model.to({x.dtype}) or {name}.to({model.dtype}))"
+            )
 
 
 def initial_log_weights(model: HandModel, batch: int, outliers: bool, outlier_weight: float = 0.05) -> torch.Tensor:
@@ -137,27 +181,43 @@ def ecm(
     """Fit poses to voxel frames by ECM.
 
     Args:
-        points: ``(B, N, 3)`` voxel centres; mask: ``(B, N)`` bool (padding False).
+        points: ``(B, N, 3)`` voxel centres; mask: ``(B, N)`` bool (padding False). ``N = 0`` (no voxels at
+            all) makes every frame empty.
         init: ``(B, 27)`` starting poses. log_weights: ``(B, K)`` starting log mixing weights (default: by
-            volume); K = 17 when ``config.outliers``.
+            volume); K = 17 when ``config.outliers``. Points, poses and weights must have the model's dtype
+            (:func:`check_model_dtype`) and its device.
 
     Returns:
         ``pose (B, 27)`` (within the joint limits), ``log_weights (B, K)`` to carry to the next frame, and an
-        :class:`ECMInfo`. A frame without voxels keeps its starting pose and is flagged ``empty``.
+        :class:`ECMInfo`. A frame without voxels keeps its starting pose and is flagged ``empty``; a frame with
+        far fewer voxels than the hand's volume predicts keeps it too and is flagged ``sparse``
+        (``ECMConfig.sparse_fraction``); neither is ``converged``. Each frame is fitted centred on its voxels'
+        centroid, so the result does not depend on where the data lie (in float32 too, up to the rounding of
+        the input coordinates).
+
+    Raises:
+        ShapeError, DTypeError, DeviceError: inputs of the wrong shape, dtype or device.
     """
     config = config or ECMConfig()
     check_tensor(points, "B N 3", "points")
     check_mask(mask, points)
     check_tensor(init, f"B {NUM_PARAMS}", "init")
     check_same_device(points, mask, init, model.lower, names=("points", "mask", "init", "model"))
+    check_model_dtype(model, points=points, init=init)
     B = points.shape[0]
     if init.shape[0] != B:
         raise ShapeError(f"init: expected {B} poses like points, got {init.shape[0]}")
     K = NUM_COMPONENTS if config.outliers else NUM_SEGMENTS
     if log_weights is None:
         log_weights = initial_log_weights(model, B, config.outliers, config.outlier_weight)
-    elif log_weights.shape != (B, K):
-        raise ShapeError(f"log_weights: expected shape ({B}, {K}), got {tuple(log_weights.shape)}")
+    elif not isinstance(log_weights, torch.Tensor) or log_weights.shape != (B, K):
+        got = tuple(log_weights.shape) if isinstance(log_weights, torch.Tensor) else type(log_weights).__name__
+        raise ShapeError(f"log_weights: expected shape ({B}, {K}), got {got}")
+    else:
+        check_same_device(log_weights, model.lower, names=("log_weights", "model"))
+        check_model_dtype(model, log_weights=log_weights)
+    if points.shape[1] == 0:  # no voxels in any frame (every voxel dropped): one padding voxel, all frames empty
+        points, mask = points.new_zeros(B, 1, 3), mask.new_zeros(B, 1)
     mask = mask.bool()
     n_valid = mask.sum(1)
     empty = n_valid == 0
@@ -166,18 +226,21 @@ def ecm(
     pts = (points - centre[:, None]) * mask[..., None]
     pose = model.clamp(init.clone())
     pose[:, PALM_T] = pose[:, PALM_T] - centre
+    voxel_size = estimate_voxel_size(pts, mask) if config.voxel_size is None else config.voxel_size
+    sparse = ~empty & (n_valid < config.sparse_fraction * expected_voxels(model, voxel_size))
+    skip = empty | sparse  # not fitted: they keep the starting pose
     frames = Frames(voxel_features(pts), mask, pose.clone(), n_valid)
     loop = _loop_exact if config.method == "exact" else _loop_paper
     iters = torch.zeros(B, dtype=torch.long, device=points.device)
-    for stage, outlier_log in _stages(model, config, pts, mask, n_valid):
+    for stage, outlier_log in _stages(model, config, pts, mask, n_valid, voxel_size):
         stage_frames = dataclasses.replace(frames, outlier_log=outlier_log)
-        result = loop(model, stage_frames, stage, pose, log_weights, empty.clone())
+        result = loop(model, stage_frames, stage, pose, log_weights, skip.clone())
         pose, log_weights = result.pose, result.log_weights
         iters = iters + result.iterations
     pose[:, PALM_T] = pose[:, PALM_T] + centre
-    pose = torch.where(empty[:, None], model.clamp(init), pose)
-    loglik = torch.where(empty, torch.zeros_like(result.loglik), result.loglik)
-    info = ECMInfo(iters, loglik, result.converged & ~empty, empty, log_weights.exp())
+    pose = torch.where(skip[:, None], model.clamp(init), pose)
+    loglik = torch.where(skip, torch.zeros_like(result.loglik), result.loglik)
+    info = ECMInfo(iters, loglik, result.converged & ~skip, empty, sparse, log_weights.exp())
     return pose, log_weights, info
 
 
@@ -269,19 +332,23 @@ def _index(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
 
 
 def _stages(
-    model: HandModel, config: ECMConfig, pts: torch.Tensor, mask: torch.Tensor, n_valid: torch.Tensor
+    model: HandModel,
+    config: ECMConfig,
+    pts: torch.Tensor,
+    mask: torch.Tensor,
+    n_valid: torch.Tensor,
+    voxel_size: float | torch.Tensor,
 ) -> list[tuple[Stage, torch.Tensor | None]]:
     """The stages of a fit and their outlier log-densities ``(B,)``: each coarse-to-fine extra variance with the
     density uniform over the voxels' bounding box (wide basin), then ``config.extra_variance`` with the final
     density (``config.outlier_density``: the box, or uniform over the occupied volume, robust: segments keep
-    only voxels they explain better than the data's own density)."""
+    only voxels they explain better than the data's own density, with the voxel edge ``voxel_size``)."""
     box = final = None
     if config.outliers:
         box = outlier_log_density(pts, mask)
         final = box
         if config.outlier_density == "occupied":
-            vs = estimate_voxel_size(pts, mask) if config.voxel_size is None else config.voxel_size
-            final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * vs**3))
+            final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * voxel_size**3))
     floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
     cap = None
     if config.outliers:
@@ -295,12 +362,28 @@ def _stages(
     return stages
 
 
+def expected_voxels(model: HandModel, voxel_size: float | torch.Tensor) -> torch.Tensor:
+    """The number of voxels of edge ``voxel_size`` (a number or per frame ``(B,)``) that fill the hand's volume:
+    ``model.segment_volumes.sum() / voxel_size**3`` (a number or ``(B,)``)."""
+    return model.segment_volumes.sum() / torch.as_tensor(voxel_size, dtype=model.dtype, device=model.device) ** 3
+
+
 def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 24) -> torch.Tensor:
-    """Typical voxel spacing ``(B,)`` of ``points (B, N, 3)``: the median nearest-neighbour distance of a few
-    voxels per frame (0.003 for an empty frame)."""
+    """Typical voxel spacing ``(B,)`` of ``points (B, N, 3)``, ``mask (B, N)``: the median nearest-neighbour
+    distance of a few voxels per frame (0.003 for an empty frame).
+
+    Each frame is first shifted by its centroid rounded to whole metres: ``cdist`` expands the distances as
+    ``|x|^2 + |y|^2 - 2 x.y``, which in float32 cancels badly far from the origin (at 100 m the estimate was 10x
+    too large). The shift is exact in floating point where it matters and zero within half a metre of the
+    origin, where the estimate is the one of the unshifted voxels (bit for bit, so results there are unchanged).
+    """
     B, N, _ = points.shape
     if N == 0:
         return points.new_full((B,), 0.003)
+    mask = mask.bool()
+    n = mask.sum(1).clamp(min=1)[:, None]
+    offset = ((points * mask[..., None]).sum(1) / n).round()  # (B, 3)
+    points = points - offset[:, None]
     idx = torch.linspace(0, N - 1, min(sample, N), device=points.device).long()
     d = torch.cdist(points[:, idx], points)  # (B, s, N)
     d.masked_fill_(~mask[:, None, :] | (d < 1e-9), float("inf"))  # padding and the voxel itself
@@ -347,7 +430,7 @@ def _loop_exact(
 
     Converged elements leave the working set: when fewer than ``compact_fraction`` of it are still active, the
     batch is compacted, so a few hard frames do not keep the whole batch iterating. ``done (B,)`` flags the
-    frames not to fit (the empty ones).
+    frames not to fit (the empty and sparse ones).
     """
     config = stage.config
     B = pose.shape[0]
@@ -411,8 +494,8 @@ def _loop_paper(
 ) -> StageResult:
     """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence.
 
-    ``done (B,)`` flags the frames not to fit (the empty ones); a frame is done once its log-likelihood changes
-    by less than ``tol`` per voxel and no pose parameter moves by more than ``step_tol``.
+    ``done (B,)`` flags the frames not to fit (the empty and sparse ones); a frame is done once its
+    log-likelihood changes by less than ``tol`` per voxel and no pose parameter moves by more than ``step_tol``.
     """
     config = stage.config
     B = pose.shape[0]

@@ -10,17 +10,22 @@ from tqdm.auto import tqdm
 
 from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size
+from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.hand.model import HandModel
-from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R
+from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
 
-__all__ = ["TrackResult", "track", "predict_constant_velocity"]
+__all__ = ["TrackResult", "track", "predict_constant_velocity", "sequence_offset", "sequence_voxel_size"]
 
 
 @dataclass
 class TrackResult:
     """Per-frame results, each ``(S, T, ...)``: pose ``(S, T, 27)``, keypoints ``(S, T, 21, 3)``, loglik,
-    iterations, converged and empty flags ``(S, T)``, mixing weights ``(S, T, K)``."""
+    iterations, converged, empty and sparse flags ``(S, T)``, mixing weights ``(S, T, K)``.
+
+    ``empty``: the frame has no voxels. ``sparse``: it has voxels, but far fewer than the hand's volume predicts
+    (``ECMConfig.sparse_fraction``, see :class:`~torchhand.estimate.ecm.ECMInfo`); an empty frame is not sparse.
+    Neither is fitted: such a frame keeps the previous frame's pose and is not ``converged``.
+    """
 
     pose: torch.Tensor
     keypoints: torch.Tensor
@@ -28,6 +33,7 @@ class TrackResult:
     iterations: torch.Tensor
     converged: torch.Tensor
     empty: torch.Tensor
+    sparse: torch.Tensor
     weights: torch.Tensor
 
     def sequence(self, s: int) -> TrackResult:
@@ -43,6 +49,42 @@ def predict_constant_velocity(model: HandModel, prev: torch.Tensor, prev2: torch
     return model.clamp(pred)
 
 
+def _first_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each sequence's first frame with voxels: its points ``(S, N, 3)`` and mask ``(S, N)`` (frame 0 if none)."""
+    mask = mask.bool()
+    first = mask.any(-1).int().argmax(-1)  # (S,)
+    rows = torch.arange(points.shape[0], device=points.device)
+    return points[rows, first], mask[rows, first]
+
+
+def sequence_offset(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The shift ``(S, 3)`` that :func:`track` subtracts from each sequence of ``points (S, T, N, 3)``,
+    ``mask (S, T, N)`` (and adds back to its results): the centroid of its first frame with voxels, rounded to
+    whole metres.
+
+    Rounded, the shift is exact in floating point (a coordinate within a factor of 2 of it loses nothing), so
+    the tracker sees the same voxels as if they had been recorded near the origin; data within half a metre of
+    the origin are not shifted at all. Float32 coordinates near 100 m are themselves rounded to 7.6 um: that
+    rounding stays in the data.
+    """
+    S, T, N, _ = points.shape
+    if T == 0 or N == 0:
+        return points.new_zeros(S, 3)
+    pts, m = _first_frames(points, mask)
+    n = m.sum(1).clamp(min=1)[:, None]
+    return ((pts * m[..., None]).sum(1) / n).round()
+
+
+def sequence_voxel_size(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each sequence's voxel size ``(S,)`` from ``points (S, T, N, 3)``, ``mask (S, T, N)``: the
+    :func:`~torchhand.estimate.ecm.estimate_voxel_size` of its first frame with voxels (0.003 for a sequence
+    without any)."""
+    S, T, N, _ = points.shape
+    if T == 0 or N == 0:
+        return points.new_full((S,), 0.003)
+    return estimate_voxel_size(*_first_frames(points, mask))
+
+
 def track(
     model: HandModel,
     points: torch.Tensor,
@@ -56,56 +98,75 @@ def track(
     """Track S sequences of T voxel frames together.
 
     Args:
-        points: ``(S, T, N, 3)`` voxel centres, padded; mask: ``(S, T, N)`` bool. Sequences of different
-            lengths are padded with empty frames (mask all False), which keep the previous pose and are flagged.
+        points: ``(S, T, N, 3)`` voxel centres, padded, in the model's dtype (a :class:`DTypeError` otherwise);
+            mask: ``(S, T, N)`` bool. Sequences of different lengths are padded with empty frames (mask all
+            False), which keep the previous pose and are flagged; ``N = 0`` makes every frame empty.
         init_pose: ``(S, 27)`` pose of frame 0's start; or init_keypoints: ``(S, 21, 3)``, fitted by
-            :meth:`HandModel.fit_keypoints`.
+            :meth:`HandModel.fit_keypoints`. Either is cast to the model's dtype.
         config: the ECM settings. velocity: start each frame from a constant-velocity prediction of the two
             previous poses (``False``: from the previous pose, the paper's warm start). progress: show a progress
             bar over frames.
 
     Returns:
-        A :class:`TrackResult`. Every pose lies within the joint limits.
+        A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
+        each sequence's voxel size is estimated once (:func:`sequence_voxel_size`); it sets the occupied outlier
+        density and the ``sparse`` flag. Nothing depends on where the data lie: each sequence is tracked shifted
+        by :func:`sequence_offset` (exact), every frame fitted centred on its voxels (see
+        :func:`~torchhand.estimate.ecm.ecm`).
     """
     check_tensor(points, "S T N 3", "points")
     check_mask(mask, points)
     check_same_device(points, mask, model.lower, names=("points", "mask", "model"))
+    check_model_dtype(model, points=points)
     S, T = points.shape[:2]
+    if T == 0:
+        raise ShapeError(f"points: expected at least one frame, got shape {tuple(points.shape)}")
     if (init_pose is None) == (init_keypoints is None):
         raise ValueError("track: give exactly one of init_pose (S, 27) or init_keypoints (S, 21, 3)")
     if init_pose is not None:
         check_tensor(init_pose, f"S {NUM_PARAMS}", "init_pose")
         if init_pose.shape[0] != S:
             raise ShapeError(f"init_pose: expected {S} poses (one per sequence), got {init_pose.shape[0]}")
-        pose = model.clamp(init_pose.to(points.dtype))
+        check_same_device(init_pose, model.lower, names=("init_pose", "model"))
     else:
         check_tensor(init_keypoints, f"S {NUM_KEYPOINTS} 3", "init_keypoints")
         if init_keypoints.shape[0] != S:
             raise ShapeError(f"init_keypoints: expected {S} sets, got {init_keypoints.shape[0]}")
-        pose = model.fit_keypoints(init_keypoints.to(points.dtype))
+        check_same_device(init_keypoints, model.lower, names=("init_keypoints", "model"))
+    # track near the origin: everything in a frame shifted by each sequence's offset, added back at the end
+    offset = sequence_offset(points, mask)  # (S, 3)
+    points = points - offset[:, None, None]
+    if init_pose is not None:
+        pose = model.clamp(init_pose.to(model.dtype))
+        pose[:, PALM_T] = pose[:, PALM_T] - offset
+    else:
+        pose = model.fit_keypoints(init_keypoints.to(model.dtype) - offset[:, None])
     config = config or ECMConfig()
-    if config.outliers and config.outlier_density == "occupied" and config.voxel_size is None:
-        # the voxel spacing is a property of the sequence: estimate it once, from each sequence's frame 0
-        config = dataclasses.replace(config, voxel_size=estimate_voxel_size(points[:, 0], mask[:, 0].bool()))
+    if config.voxel_size is None:
+        # the voxel spacing is a property of the sequence: estimate it once, from its first frame with voxels
+        config = dataclasses.replace(config, voxel_size=sequence_voxel_size(points, mask))
     log_weights = None
     prev2 = None
-    out = {k: [] for k in ("pose", "loglik", "iterations", "converged", "empty", "weights")}
+    out = {k: [] for k in ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights")}
     for t in tqdm(range(T), desc="tracking", unit="frame", disable=not progress, leave=False):
         start = pose
         if velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
         new_pose, new_lw, info = ecm(model, points[:, t], mask[:, t], start, log_weights, config)
-        # an empty frame keeps the previous pose (not the prediction) and its weights
-        new_pose = torch.where(info.empty[:, None], pose, new_pose)
+        # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
+        skip = info.empty | info.sparse
+        new_pose = torch.where(skip[:, None], pose, new_pose)
         if log_weights is not None:
-            new_lw = torch.where(info.empty[:, None], log_weights, new_lw)
+            new_lw = torch.where(skip[:, None], log_weights, new_lw)
         prev2, pose, log_weights = pose, new_pose, new_lw
         out["pose"].append(pose)
         out["loglik"].append(info.loglik)
         out["iterations"].append(info.iterations)
         out["converged"].append(info.converged)
         out["empty"].append(info.empty)
+        out["sparse"].append(info.sparse)
         out["weights"].append(info.weights)
     stacked = {k: torch.stack(v, 1) for k, v in out.items()}
-    kp = model.keypoints(stacked["pose"])
+    kp = model.keypoints(stacked["pose"]) + offset[:, None, None]
+    stacked["pose"][..., PALM_T] += offset[:, None]
     return TrackResult(keypoints=kp, **stacked)
