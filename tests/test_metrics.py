@@ -148,3 +148,45 @@ def test_summarize_without_poses_and_errors():
         summarize(pred, true, pred_pose=torch.zeros(8, 27))
     with pytest.raises(ShapeError):
         summarize(pred, true, torch.zeros(7, 27), torch.zeros(7, 27))
+
+
+def test_item3_summarize_leaves_empty_frames_out_and_counts_them():
+    pred, true = _keypoints(10, scale=0.004)
+    pred[[2, 7]] += 0.5  # frames without voxels: whatever pose they kept is not an estimate
+    g = torch.Generator().manual_seed(4)
+    tp = torch.randn(10, 27, generator=g, dtype=torch.float64)
+    pp = tp + 0.01 * torch.randn(10, 27, generator=g, dtype=torch.float64)
+    empty = torch.zeros(10, dtype=torch.bool)
+    empty[[2, 7]] = True
+    s = summarize(pred, true, pp, tp, empty=empty)
+    keep = ~empty
+    ref = summarize(pred[keep], true[keep], pp[keep], tp[keep])
+    assert (s["frames"], s["scored_frames"], s["empty_frames"], s["sparse_frames"]) == (10, 8, 2, 0)
+    assert ref["frames"] == ref["scored_frames"] == 8 and ref["empty_frames"] == 0
+    for k in ref:
+        if k not in ("frames", "scored_frames", "empty_frames"):
+            assert s[k] == ref[k], k
+    assert s["mean_mm"] < 10.0 and s["failure_rate"] == 0.0  # the 500 mm frames do not count
+
+
+def test_item3_summarize_of_only_empty_frames_measures_nothing():
+    pred, true = _keypoints(4)
+    s = summarize(pred, pred.clone(), torch.zeros(4, 27), torch.zeros(4, 27), empty=torch.ones(4, dtype=torch.bool))
+    json.dumps(s)
+    assert (s["frames"], s["scored_frames"], s["empty_frames"]) == (4, 0, 4)
+    for k in ("mean_mm", "median_mm", "worst_frame_mm", "max_mm", "auc", "failure_rate"):
+        assert s[k] is None, k  # not 0 mm and AUC 0.99: nothing was measured
+    assert set(s["per_keypoint_mm"].values()) == {None} and set(s["curve"]["fractions"]) == {None}
+    assert s["joint_angles"]["mean_deg"] is None
+    with pytest.raises(ShapeError, match="empty"):
+        summarize(pred, true, empty=torch.ones(3, dtype=torch.bool))
+    with pytest.raises(ShapeError, match="sparse"):
+        summarize(pred, true, sparse=torch.ones(4))
+
+
+def test_item4_summarize_counts_sparse_frames():
+    pred, true = _keypoints(6)
+    sparse = torch.tensor([True, False, True, False, False, False])
+    s = summarize(pred, true, sparse=sparse)
+    assert s["sparse_frames"] == 2 and s["scored_frames"] == 6  # counted, and scored like the others
+    assert s["mean_mm"] == summarize(pred, true)["mean_mm"]

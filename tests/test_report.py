@@ -1,10 +1,13 @@
 """Tests of torchhand.eval.report: records to the report dict and its CSV, with made-up estimates."""
 
 import csv
+import hashlib
+import json
 
 import pytest
 import torch
 
+from torchhand.eval import report
 from torchhand.eval.evaluate import EvalConfig
 from torchhand.eval.metrics import summarize
 from torchhand.eval.report import (
@@ -15,6 +18,7 @@ from torchhand.eval.report import (
     sequence_name,
     tracking_stats,
     write_csv,
+    write_report,
 )
 
 
@@ -36,7 +40,7 @@ def test_names_and_tracking_stats():
     assert sequence_name(7, "/x/my seq (1).h5") == "007_my_seq_1_"
     assert sequence_name(12, "/x/a.b.h5") == "012_a.b"
     stats = tracking_stats(torch.tensor([2, 4]), torch.tensor([True, False]), torch.tensor([False, True]))
-    assert stats == {"mean_iterations": 3.0, "converged_fraction": 0.5, "empty_frames": 1}
+    assert stats == {"mean_iterations": 3.0, "converged_fraction": 0.5, "empty_frames": 1, "sparse_frames": 0}
 
 
 def test_report_pools_frames_and_lists_skipped_files(tmp_path):
@@ -72,3 +76,69 @@ def test_joint_angles_over_the_sequences_that_have_a_pose(tmp_path):
             "joint_angles"
         ]
     )
+
+
+def test_item3_a_sequence_without_voxels_is_reported_failed(tmp_path):
+    records = [record(0, 4, 0.001), record(1, 3, 0.002)]
+    records[1].empty = torch.ones(3, dtype=torch.bool)  # no voxels in any frame: its pose is the start's
+    records[1].keypoints = records[1].true_keypoints.float()  # "perfect", were it scored
+    records[0].empty = torch.tensor([False, True, False, False])
+    records[0].sparse = torch.tensor([True, False, False, False])
+    rep = build_report(EvalConfig(inputs=["x"], out=str(tmp_path)), records, [], 1, {}, {})
+    ok, bad = rep["sequences"]
+    assert (ok["status"], ok["reason"]) == ("ok", None)
+    assert bad["status"] == "failed" and bad["reason"] == "no voxels in any of its 3 frames"
+    assert bad["metrics"]["mean_mm"] is None and bad["metrics"]["auc"] is None and bad["metrics"]["empty_frames"] == 3
+    assert rep["overall"]["failed"] == ["001_seq_1"]
+    o = rep["overall"]["metrics"]
+    assert (o["frames"], o["scored_frames"], o["empty_frames"], o["sparse_frames"]) == (7, 3, 4, 1)
+    assert o["mean_mm"] == pytest.approx(ok["metrics"]["mean_mm"])  # the failed sequence adds nothing
+    assert ok["tracking"]["sparse_frames"] == 1 and rep["overall"]["tracking"]["empty_frames"] == 4
+    write_csv(tmp_path / "s.csv", rep["sequences"])
+    rows = list(csv.DictReader((tmp_path / "s.csv").open()))
+    assert rows[1]["status"] == "failed" and rows[1]["mean_mm"] == "" and rows[1]["auc"] == ""
+    assert rows[0]["sparse_frames"] == "1" and rows[0]["empty_frames"] == "1"
+
+
+def test_item7_write_report_lists_its_files_and_removes_what_it_no_longer_lists(tmp_path):
+    records = [record(0, 4, 0.001), record(2, 3, 0.002)]
+    for r in records:
+        r.result = f"results/{sequence_name(r.index, r.path)}.h5"
+        (tmp_path / r.result).parent.mkdir(exist_ok=True)
+        (tmp_path / r.result).write_bytes(b"result " + r.result.encode())
+    stale = [tmp_path / "plots" / "curve_005_gone.png", tmp_path / "plots" / "error_005_gone.png",
+             tmp_path / "results" / "005_gone.h5"]  # fmt: skip
+    for p in stale:
+        p.parent.mkdir(exist_ok=True)
+        p.write_bytes(b"from an earlier report")
+    (tmp_path / "plots" / "notes.txt").write_text("not the report's")
+    rep = build_report(EvalConfig(inputs=["x"], out=str(tmp_path)), records, [], 1, {}, {})
+    write_report(tmp_path, rep, records, plots=True)
+    assert not any(p.exists() for p in stale) and (tmp_path / "plots" / "notes.txt").exists()
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved == rep and set(saved["files"]) == {
+        "per_sequence.csv", "plots/curve_overall.png", "plots/curve_000_seq_0.png", "plots/error_000_seq_0.png",
+        "plots/curve_002_seq_2.png", "plots/error_002_seq_2.png", "results/000_seq_0.h5", "results/002_seq_2.h5",
+    }  # fmt: skip
+    for p, entry in saved["files"].items():
+        data = (tmp_path / p).read_bytes()
+        assert entry == {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}, p
+    write_report(tmp_path, build_report(EvalConfig(inputs=["x"], out=str(tmp_path)), records, [], 1, {}, {}),
+                 records, plots=False)  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["notes.txt"]
+
+
+def test_item7_an_interrupted_report_write_leaves_no_report_json(tmp_path, monkeypatch):
+    records = [record(0, 4, 0.001)]
+    config = EvalConfig(inputs=["x"], out=str(tmp_path))
+    write_report(tmp_path, build_report(config, records, [], 1, {}, {}), records, plots=False)
+    assert (tmp_path / "report.json").exists()
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "write_csv", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_report(tmp_path, build_report(config, records, [], 1, {}, {}), records, plots=False)
+    # the old report.json is gone before anything of the new report is written: never an old report beside new files
+    assert not (tmp_path / "report.json").exists()

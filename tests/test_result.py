@@ -35,7 +35,7 @@ def test_result_round_trip(tmp_path):
     assert back["attrs"] == attrs
     with h5py.File(tmp_path / "r.h5") as f:
         assert f.attrs["format"] == "torchhand.result" and f["pose"].chunks == (1, 27)
-        assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged"}
+        assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged", "empty", "sparse"}
 
 
 def test_result_of_a_real_track_call(tmp_path, model32):
@@ -94,3 +94,34 @@ def test_read_result_rejects_other_files(tmp_path):
         read_result(tmp_path / "r.h5")
     with pytest.raises(FileNotFoundError):
         read_result(tmp_path / "missing.h5")
+
+
+def test_item3_result_files_store_empty_and_sparse_frames(tmp_path):
+    empty = torch.tensor([[False, True, True, False]])
+    sparse = torch.tensor([[True, False, False, False]])
+    write_result(tmp_path / "r.h5", one_sequence(4, empty=empty, sparse=sparse), {"method": "m", "hand": "h"})
+    back = read_result(tmp_path / "r.h5")
+    assert back["empty"].dtype == torch.bool and torch.equal(back["empty"], empty[0])
+    assert torch.equal(back["sparse"], sparse[0])
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert f["empty"].dtype == np.bool_ and f["sparse"].shape == (4,)
+    with pytest.raises(FileFormatError, match="empty.*T = 4"):
+        write_result(
+            tmp_path / "bad.h5", one_sequence(4, empty=torch.ones(1, 3, dtype=torch.bool)), {"method": "m", "hand": "h"}
+        )
+    with pytest.raises(FileFormatError, match="sparse.*bool"):
+        write_result(tmp_path / "bad.h5", one_sequence(4, sparse=torch.ones(1, 4)), {"method": "m", "hand": "h"})
+    assert listing(tmp_path) == ["r.h5"]
+
+
+def test_item3_old_result_files_without_flags_read_as_all_false(tmp_path):
+    write_result(tmp_path / "r.h5", one_sequence(3), {"method": "m", "hand": "h"})  # no flags given: all False
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        assert not f["empty"][()].any()
+        del f["empty"], f["sparse"]  # as written before the flags existed
+    back = read_result(tmp_path / "r.h5")
+    assert torch.equal(back["empty"], torch.zeros(3, dtype=torch.bool)) and not back["sparse"].any()
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        f.create_dataset("empty", data=np.zeros(3, np.int8))
+    with pytest.raises(FileFormatError, match="/empty: expected dtype bool"):
+        read_result(tmp_path / "r.h5")

@@ -2,8 +2,11 @@
 
 Format: root attributes ``format = "torchhand.result"``, ``version = 1``, ``method`` and ``hand`` (strings) plus any
 extra string or number attributes; datasets ``/pose (T, 27)``, ``/keypoints (T, 21, 3)``, ``/loglik (T,)``
-(float32), ``/iterations (T,)`` int32, ``/converged (T,)`` bool, chunked one frame per chunk and compressed like a
-sequence file. Checks, errors and atomic writes as for sequence files (:mod:`torchhand.data.sequence`).
+(float32), ``/iterations (T,)`` int32, ``/converged (T,)`` bool, ``/empty (T,)`` bool (the frame had no voxels: its
+pose is the previous frame's, not an estimate) and ``/sparse (T,)`` bool (far fewer voxels than the hand predicts),
+chunked one frame per chunk and compressed like a sequence file. ``/empty`` and ``/sparse`` are optional on reading:
+files written before they existed read as all False. Checks, errors and atomic writes as for sequence files
+(:mod:`torchhand.data.sequence`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ RESULT_FORMAT = "torchhand.result"
 
 _RESERVED = ("format", "version")
 _DATASETS = ("pose", "keypoints", "loglik", "iterations", "converged")
+_FLAGS = ("empty", "sparse")  # optional: all False when the result has none (writing) or the file none (reading)
 
 
 class TrackedSequence(Protocol):
@@ -34,6 +38,8 @@ class TrackedSequence(Protocol):
     loglik: torch.Tensor
     iterations: torch.Tensor
     converged: torch.Tensor
+    empty: torch.Tensor  # optional, like sparse: stored as all False when absent
+    sparse: torch.Tensor
 
 
 def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[str, hdf5.Attr]) -> None:
@@ -43,7 +49,8 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         result: a :class:`~torchhand.estimate.TrackResult` of ONE sequence, ``S = 1`` (for example
             ``track(...).sequence(s)``), on any device: ``pose (1, T, 27)``, ``keypoints (1, T, 21, 3)``,
             ``loglik (1, T)`` (no NaN; -inf is allowed for a failed frame), ``iterations (1, T)`` integer counts
-            (stored as int32), ``converged (1, T)`` bool. Its other fields are not stored.
+            (stored as int32), ``converged (1, T)`` bool, and when it has them ``empty (1, T)`` and ``sparse (1, T)``
+            bool (stored as all False when absent). Its other fields are not stored.
         attrs: must hold ``method`` and ``hand`` (strings); other string or number entries are stored too.
 
     Raises:
@@ -82,6 +89,17 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         raise FileFormatError(f"{where}: iterations: expected non-negative int32 counts, got [{it.min()}, {it.max()}]")
     data["iterations"] = it.astype(np.int32)
     data["converged"] = hdf5.check_array(where, "converged", fields["converged"], ("T",), "bool", sz)
+    for name in _FLAGS:
+        value = getattr(result, name, None)
+        if value is None:
+            data[name] = np.zeros(sz["T"], dtype=np.bool_)
+            continue
+        if not isinstance(value, torch.Tensor | np.ndarray):
+            raise FileFormatError(f"{where}: result.{name}: expected a tensor, got {type(value).__name__}")
+        flag = hdf5.as_numpy(value)
+        if flag.ndim < 1 or flag.shape[0] != 1:
+            raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got {name} of shape {flag.shape}")
+        data[name] = hdf5.check_array(where, name, flag[0], ("T",), "bool", sz)
     if not isinstance(attrs, dict):
         raise FileFormatError(f"{where}: attrs: expected a dict, got {type(attrs).__name__}")
     extra = hdf5.check_attrs(where, attrs, _RESERVED)
@@ -93,7 +111,7 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         f.attrs["version"] = hdf5.FORMAT_VERSION
         for k, v in extra.items():
             f.attrs[k] = v
-        for k in _DATASETS:
+        for k in _DATASETS + _FLAGS:
             hdf5.create_dataset(f, k, data[k], per_frame=True)
 
 
@@ -102,8 +120,9 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
 
     Returns:
         ``{"pose": (T, 27), "keypoints": (T, 21, 3), "loglik": (T,), "iterations": (T,) int32,
-        "converged": (T,) bool, "attrs": dict}``; tensors on the CPU; ``attrs`` holds ``method``, ``hand`` and
-        the extra attributes (not ``format`` and ``version``).
+        "converged": (T,) bool, "empty": (T,) bool, "sparse": (T,) bool, "attrs": dict}``; tensors on the CPU;
+        ``empty`` and ``sparse`` all False for a file without them; ``attrs`` holds ``method``, ``hand`` and the
+        extra attributes (not ``format`` and ``version``).
 
     Raises:
         FileFormatError: naming the file and what is wrong with it.
@@ -125,6 +144,13 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
             ds = hdf5.get_dataset(where, f, name, required=True)
             hdf5.check_stored(where, ds, shape, dtype, sz)
             out[name] = ds[()]
+        for name in _FLAGS:
+            ds = hdf5.get_dataset(where, f, name, required=False)
+            if ds is None:
+                out[name] = np.zeros(sz["T"], dtype=np.bool_)
+            else:
+                hdf5.check_stored(where, ds, ("T",), np.bool_, sz)
+                out[name] = ds[()]
         attrs = {k: hdf5.attr_value(v) for k, v in f.attrs.items() if k not in _RESERVED}
     for k in ("method", "hand"):
         if not isinstance(attrs.get(k), str):

@@ -9,7 +9,8 @@ degrees. Shapes: F frames (any leading dims flattened), J = 21 keypoints, D = 27
 - :func:`worst_keypoint_curve`: the field's curve, the fraction of frames whose *worst* keypoint error is at most
   each threshold, and its normalised area (AUC).
 - :func:`failure_rate`: the fraction of frames whose mean keypoint error exceeds a threshold.
-- :func:`summarize`: all of the above as a JSON-ready dict.
+- :func:`summarize`: all of the above as a JSON-ready dict; frames without voxels (``empty``) are left out and
+  counted, frames with too few (``sparse``) counted.
 
 :func:`mean_keypoint_error` is the package's one mean keypoint error: the CLI, the demo, the evaluation and the
 benchmarks all call it. :data:`PAPER_SECONDS_PER_FRAME` is the paper's speed, the reference of every speed-up.
@@ -161,6 +162,8 @@ def summarize(
     true_pose: torch.Tensor | None = None,
     thresholds=None,
     failure_threshold: float = 0.020,
+    empty: torch.Tensor | None = None,
+    sparse: torch.Tensor | None = None,
 ) -> dict[str, object]:
     """Every metric of one set of frames as a JSON-ready dict (millimetres, degrees).
 
@@ -169,31 +172,60 @@ def summarize(
         pred_pose, true_pose: ``(F, 27)``, optional (both or neither): adds the joint-angle errors.
         thresholds: of the worst-keypoint curve (metres), default 0 to 50 mm.
         failure_threshold: a frame fails when its mean keypoint error exceeds this (metres).
+        empty: ``(F,)`` bool, optional: frames without voxels. They hold no estimate (the tracker kept the previous
+            pose), so they are left out of every error statistic and only counted.
+        sparse: ``(F,)`` bool, optional: frames with far fewer voxels than the hand predicts; counted (their pose,
+            kept from the previous frame, is scored like any other).
 
     Returns:
-        ``frames``; ``mean_mm`` (mean keypoint error over all keypoints and frames), ``median_mm`` and
+        ``frames`` (F, all of them), ``scored_frames`` (those not empty), ``empty_frames``, ``sparse_frames``;
+        over the scored frames: ``mean_mm`` (mean keypoint error over all keypoints and frames), ``median_mm`` and
         ``worst_frame_mm`` (median and maximum over frames of the per-frame mean), ``max_mm`` (the largest
         single keypoint error); ``per_keypoint_mm`` {keypoint name: mean}; ``curve`` {``thresholds_mm``,
         ``fractions``} and ``auc`` (:func:`worst_keypoint_curve`); ``failure_rate`` and ``failure_threshold_mm``;
-        ``joint_angles`` (:func:`joint_angle_summary`) or None without poses.
+        ``joint_angles`` (:func:`joint_angle_summary`) or None without poses. With no frame to score (none given,
+        or all empty) every one of these numbers is None: nothing was measured.
     """
     err = keypoint_errors(pred_keypoints, true_keypoints).reshape(-1, NUM_KEYPOINTS).to(torch.float64)
     if (pred_pose is None) != (true_pose is None):
         raise TorchhandError("summarize: give both pred_pose and true_pose, or neither")
     F = err.shape[0]
+    flags = {}
+    for name, x in (("empty", empty), ("sparse", sparse)):
+        if x is None:
+            flags[name] = torch.zeros(F, dtype=torch.bool, device=err.device)
+            continue
+        if not isinstance(x, torch.Tensor) or x.dtype != torch.bool or x.numel() != F:
+            got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ShapeError(f"{name}: expected a bool tensor of {F} frames like the keypoints, got {got}")
+        flags[name] = x.reshape(F).to(err.device)
+    keep = ~flags["empty"]
+    n_scored = int(keep.sum())
+    err = err[keep]
     frame = err.mean(-1)
     curve = worst_keypoint_curve(err, thresholds)
     mm = 1e3
+    scored = n_scored > 0
+
+    def value(stat) -> float | None:  # a statistic of the scored frames, in mm; None without any
+        return float(stat()) * mm if scored else None
+
     out: dict[str, object] = {
         "frames": F,
-        "mean_mm": float(err.mean()) * mm if F else 0.0,
-        "median_mm": float(frame.median()) * mm if F else 0.0,
-        "worst_frame_mm": float(frame.max()) * mm if F else 0.0,
-        "max_mm": float(err.max()) * mm if F else 0.0,
-        "per_keypoint_mm": dict(zip(KEYPOINT_NAMES, (err.mean(0) * mm).tolist() if F else [0.0] * NUM_KEYPOINTS)),
-        "curve": {"thresholds_mm": (curve.thresholds * mm).tolist(), "fractions": curve.fractions.tolist()},
-        "auc": curve.auc,
-        "failure_rate": failure_rate(err, failure_threshold),
+        "scored_frames": n_scored,
+        "empty_frames": F - n_scored,
+        "sparse_frames": int(flags["sparse"].sum()),
+        "mean_mm": value(err.mean),
+        "median_mm": value(frame.median),
+        "worst_frame_mm": value(frame.max),
+        "max_mm": value(err.max),
+        "per_keypoint_mm": dict(zip(KEYPOINT_NAMES, (err.mean(0) * mm).tolist() if scored else [None] * NUM_KEYPOINTS)),
+        "curve": {
+            "thresholds_mm": (curve.thresholds * mm).tolist(),
+            "fractions": curve.fractions.tolist() if scored else [None] * curve.fractions.numel(),
+        },
+        "auc": curve.auc if scored else None,
+        "failure_rate": failure_rate(err, failure_threshold) if scored else None,
         "failure_threshold_mm": failure_threshold * mm,
         "joint_angles": None,
     }
@@ -201,5 +233,10 @@ def summarize(
         n = pred_pose.numel() // NUM_PARAMS
         if n != F:
             raise ShapeError(f"pred_pose: expected {F} frames like the keypoints, got {n}")
-        out["joint_angles"] = joint_angle_summary(pred_pose, true_pose)
+        _pair(pred_pose, true_pose, f"... {NUM_PARAMS}", ("pred_pose", "true_pose"))
+        if scored:
+            pp, tp = pred_pose.reshape(F, NUM_PARAMS), true_pose.reshape(F, NUM_PARAMS)
+            out["joint_angles"] = joint_angle_summary(pp[keep.to(pp.device)], tp[keep.to(tp.device)])
+        else:
+            out["joint_angles"] = {"mean_deg": None, "per_joint_deg": dict.fromkeys(JOINT_NAMES)}
     return out

@@ -2,13 +2,24 @@
 
 :class:`SequenceRecord` (a tracked sequence) and :class:`SkippedFile` are what the evaluation collects;
 :func:`build_report` scores them (:func:`torchhand.eval.metrics.summarize`) into the report dict, which
-:func:`write_csv` and :func:`write_plots` render; the report's content is described in the README
-("Eval reports"). Every file is written atomically.
+:func:`write_csv` and :func:`write_plots` render and :func:`write_report` writes as a whole; the report's content
+is described in the README ("Eval reports"). Every file is written atomically.
+
+A sequence whose frames all had no voxels has nothing to score: it is listed with ``"status": "failed"`` and
+the reason, its error statistics are None, and it adds no frame to the overall statistics.
+
+:func:`write_report` keeps the folder consistent when it is interrupted: ``report.json`` is removed first and
+written last, and it lists every file of the report (``files``: path -> bytes and SHA-256); plots and result files
+of sequences no longer in the report are removed before it is written. A folder without ``report.json`` holds no
+finished report (``torchhand eval --resume`` completes it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import hashlib
+import json
 import os
 import re
 from dataclasses import asdict, dataclass
@@ -17,7 +28,7 @@ from typing import Any
 
 import torch
 
-from torchhand.atomic import atomic_open
+from torchhand.atomic import atomic_open, atomic_write_text
 from torchhand.eval.metrics import joint_angle_summary, mean_keypoint_error, summarize
 
 __all__ = [
@@ -33,7 +44,12 @@ __all__ = [
     "CSV_COLUMNS",
     "write_csv",
     "write_plots",
+    "write_report",
+    "RESULTS_FOLDER",
 ]
+
+#: the report folder's subfolder of per-sequence result files (``results/NAME.h5``, see ``torchhand.eval.evaluate``)
+RESULTS_FOLDER = "results"
 
 REPORT_FORMAT = "torchhand.eval"
 REPORT_VERSION = 1
@@ -50,6 +66,9 @@ class SequenceRecord:
         pose: ``(T, 27)``, keypoints: ``(T, 21, 3)``, iterations, converged, empty: ``(T,)``: the estimates.
         batch: which batch of its process tracked it. batch_seconds: that batch's tracking time.
         batch_frames: the frames of that batch (all its sequences).
+        sparse: ``(T,)`` bool, frames with far fewer voxels than the hand predicts (None: not known, none counted).
+        resumed: the estimates come from a result file of an earlier run (``--resume``); the batch entries are
+        that run's. result: the result file, relative to the report folder (None: not stored).
     """
 
     index: int
@@ -66,11 +85,19 @@ class SequenceRecord:
     batch: int
     batch_seconds: float
     batch_frames: int
+    sparse: torch.Tensor | None = None
+    resumed: bool = False
+    result: str | None = None
 
     @property
     def frames(self) -> int:
         """T."""
         return int(self.keypoints.shape[0])
+
+    @property
+    def sparse_flags(self) -> torch.Tensor:
+        """``sparse``, or all False when it is None."""
+        return torch.zeros_like(self.empty) if self.sparse is None else self.sparse
 
 
 @dataclass
@@ -84,13 +111,15 @@ class SkippedFile:
 
 @dataclass
 class ProcessTiming:
-    """What one process tracked, on which device, in how many seconds (tracking alone)."""
+    """What one process tracked, on which device, in how many seconds (tracking alone); ``resumed``: how many of
+    its sequences came from stored results instead (not counted in ``sequences`` and ``frames``)."""
 
     rank: int
     device: str
     sequences: int
     frames: int
     track_seconds: float
+    resumed: int = 0
 
 
 def sequence_name(index: int, path: str) -> str:
@@ -99,31 +128,48 @@ def sequence_name(index: int, path: str) -> str:
     return f"{index:03d}_{stem}"
 
 
-def tracking_stats(iterations: torch.Tensor, converged: torch.Tensor, empty: torch.Tensor) -> dict[str, float]:
-    """Mean iterations, the converged fraction and the number of empty frames of ``(F,)`` per-frame results."""
+def tracking_stats(
+    iterations: torch.Tensor, converged: torch.Tensor, empty: torch.Tensor, sparse: torch.Tensor | None = None
+) -> dict[str, float]:
+    """Mean iterations, the converged fraction and the numbers of empty and sparse frames of ``(F,)`` per-frame
+    results."""
     return {
         "mean_iterations": float(iterations.double().mean()) if iterations.numel() else 0.0,
         "converged_fraction": float(converged.double().mean()) if converged.numel() else 0.0,
         "empty_frames": int(empty.sum()),
+        "sparse_frames": 0 if sparse is None else int(sparse.sum()),
     }
 
 
 def summary(records: list[SequenceRecord], failure_threshold: float) -> dict:
-    """:func:`~torchhand.eval.metrics.summarize` of the records' frames pooled; joint angles over the frames with
-    a true pose (None when no record has one)."""
+    """:func:`~torchhand.eval.metrics.summarize` of the records' frames pooled (empty frames left out, empty and
+    sparse frames counted); joint angles over the frames with a true pose (None when no record has one)."""
     kp = torch.cat([r.keypoints.double() for r in records])
     true = torch.cat([r.true_keypoints for r in records])
+    flags = {
+        "empty": torch.cat([r.empty.bool() for r in records]),
+        "sparse": torch.cat([r.sparse_flags.bool() for r in records]),
+    }
     with_pose = [r for r in records if r.true_pose is not None]
     if len(with_pose) == len(records):
         pred_pose = torch.cat([r.pose.double() for r in records])
         true_pose = torch.cat([r.true_pose for r in records])
-        return summarize(kp, true, pred_pose, true_pose, failure_threshold=failure_threshold)
-    out = summarize(kp, true, failure_threshold=failure_threshold)
+        return summarize(kp, true, pred_pose, true_pose, failure_threshold=failure_threshold, **flags)
+    out = summarize(kp, true, failure_threshold=failure_threshold, **flags)
     if with_pose:
-        out["joint_angles"] = joint_angle_summary(
-            torch.cat([r.pose.double() for r in with_pose]), torch.cat([r.true_pose for r in with_pose])
-        )
+        keep = torch.cat([~r.empty.bool() for r in with_pose])
+        if bool(keep.any()):
+            out["joint_angles"] = joint_angle_summary(
+                torch.cat([r.pose.double() for r in with_pose])[keep], torch.cat([r.true_pose for r in with_pose])[keep]
+            )
     return out
+
+
+def failure_reason(record: SequenceRecord) -> str | None:
+    """Why a tracked sequence has no score (every frame without voxels), or None when it has one."""
+    if bool(record.empty.bool().all()):
+        return f"no voxels in any of its {record.frames} frames"
+    return None
 
 
 def build_report(
@@ -134,10 +180,13 @@ def build_report(
     timing: dict,
     machine: dict,
 ) -> dict:
-    """The report dict (without ``plots``): format, machine, settings (``config``, an :class:`EvalConfig`),
-    timing, overall and per-sequence metrics and tracking statistics, skipped files."""
+    """The report dict (without ``plots`` and ``files``): format, machine, settings (``config``, an
+    :class:`EvalConfig`), timing, overall and per-sequence metrics and tracking statistics (a sequence without a
+    frame to score has ``"status": "failed"`` and a ``reason``, and is named in the overall ``failed``), skipped
+    files."""
     sequences = []
     for r in done:
+        reason = failure_reason(r)
         sequences.append(
             {
                 "index": r.index,
@@ -146,23 +195,29 @@ def build_report(
                 "frames": r.frames,
                 "mean_voxels": r.mean_voxels,
                 "carved": r.carved,
+                "status": "ok" if reason is None else "failed",
+                "reason": reason,
+                "result": r.result,
                 "metrics": summary([r], config.failure_threshold),
-                "tracking": tracking_stats(r.iterations, r.converged, r.empty),
+                "tracking": tracking_stats(r.iterations, r.converged, r.empty, r.sparse_flags),
                 "timing": {
                     "batch": r.batch,
                     "batch_seconds": r.batch_seconds,
                     "batch_frames_per_second": r.batch_frames / max(r.batch_seconds, 1e-12),
+                    "resumed": r.resumed,
                 },
             }
         )
     overall = {
         "sequences": len(done),
         "frames": sum(s["frames"] for s in sequences),
+        "failed": [s["name"] for s in sequences if s["status"] == "failed"],
         "metrics": summary(done, config.failure_threshold),
         "tracking": tracking_stats(
             torch.cat([r.iterations for r in done]),
             torch.cat([r.converged for r in done]),
             torch.cat([r.empty for r in done]),
+            torch.cat([r.sparse_flags for r in done]),
         ),
     }
     settings = {k: v for k, v in asdict(config).items() if k not in ("inputs", "out")}
@@ -183,12 +238,18 @@ def build_report(
 CSV_COLUMNS = [
     "index", "name", "path", "frames", "mean_voxels", "carved", "mean_mm", "median_mm", "worst_frame_mm", "max_mm",
     "auc", "failure_rate", "joint_angle_mean_deg", "mean_iterations", "converged_fraction", "empty_frames",
-    "batch_frames_per_second",
+    "batch_frames_per_second", "sparse_frames", "status",
 ]  # fmt: skip
 
 
+def _num(x) -> str:
+    """A CSV cell: ``""`` for a statistic that was not measured (None)."""
+    return "" if x is None else f"{x:.6g}"
+
+
 def write_csv(path: str | os.PathLike, sequences: list[dict]) -> None:
-    """``per_sequence.csv``: one row of :data:`CSV_COLUMNS` per entry of the report's ``sequences``."""
+    """``per_sequence.csv``: one row of :data:`CSV_COLUMNS` per entry of the report's ``sequences`` (an empty cell
+    for a statistic a failed sequence does not have)."""
     with atomic_open(path) as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS, lineterminator="\n")
         w.writeheader()
@@ -198,20 +259,23 @@ def write_csv(path: str | os.PathLike, sequences: list[dict]) -> None:
                 {
                     "index": s["index"], "name": s["name"], "path": s["path"], "frames": s["frames"],
                     "mean_voxels": f"{s['mean_voxels']:.1f}", "carved": int(s["carved"]),
-                    **{k: f"{m[k]:.6g}" for k in ("mean_mm", "median_mm", "worst_frame_mm", "max_mm", "auc")},
-                    "failure_rate": f"{m['failure_rate']:.6g}",
-                    "joint_angle_mean_deg": "" if ja is None else f"{ja['mean_deg']:.6g}",
+                    **{k: _num(m[k]) for k in ("mean_mm", "median_mm", "worst_frame_mm", "max_mm", "auc")},
+                    "failure_rate": _num(m["failure_rate"]),
+                    "joint_angle_mean_deg": "" if ja is None else _num(ja["mean_deg"]),
                     **{k: s["tracking"][k] for k in ("mean_iterations", "converged_fraction", "empty_frames")},
                     "batch_frames_per_second": f"{s['timing']['batch_frames_per_second']:.6g}",
+                    "sparse_frames": s["tracking"].get("sparse_frames", 0), "status": s.get("status", "ok"),
                 }
             )  # fmt: skip
 
 
 def write_plots(out: Path, sequences: list[dict], records: list[SequenceRecord], overall: dict) -> dict:
-    """``plots/``: the worst-keypoint curve of all frames and of each sequence, each sequence's error over time.
+    """``plots/``: the worst-keypoint curve of all frames and of each sequence, each sequence's error over time
+    (a gap at each frame without voxels).
 
     Returns the report's ``plots`` entry: ``{"overall_curve": path, "sequences": {name: {"curve": path,
-    "error_over_time": path}}}``, paths relative to ``out``.
+    "error_over_time": path}}}``, paths relative to ``out``; a sequence (or all of them) without a frame to score
+    has no plots (None).
     """
     from torchhand import viz
 
@@ -223,28 +287,78 @@ def write_plots(out: Path, sequences: list[dict], records: list[SequenceRecord],
     def saved(p: Path) -> str:
         return str(p.relative_to(out))
 
-    label = f"all ({overall['metrics']['frames']} frames, AUC {overall['metrics']['auc']:.3f})"
-    listing: dict = {
-        "overall_curve": saved(
+    m_all = overall["metrics"]
+    listing: dict = {"overall_curve": None, "sequences": {}}
+    if m_all["auc"] is not None:
+        label = f"all ({m_all['scored_frames']} frames, AUC {m_all['auc']:.3f})"
+        listing["overall_curve"] = saved(
             viz.plot_curve(
-                {label: curve(overall["metrics"])},
-                plots / "curve_overall.png",
-                title="worst keypoint error, all sequences",
+                {label: curve(m_all)}, plots / "curve_overall.png", title="worst keypoint error, all sequences"
             )
-        ),
-        "sequences": {},
-    }
+        )
     for s, r in zip(sequences, records):
         name = s["name"]
+        if s["metrics"]["auc"] is None:
+            listing["sequences"][name] = {"curve": None, "error_over_time": None}
+            continue
         c = viz.plot_curve(
             {f"{name} (AUC {s['metrics']['auc']:.3f})": curve(s["metrics"])},
             plots / f"curve_{name}.png",
             title=f"worst keypoint error, {name}",
         )
-        e = viz.plot_error_over_time(
-            {"mean keypoint error": mean_keypoint_error(r.keypoints.double(), r.true_keypoints) * 1e3},
-            plots / f"error_{name}.png",
-            title=name,
-        )
+        err = mean_keypoint_error(r.keypoints.double(), r.true_keypoints) * 1e3
+        err = torch.where(r.empty.bool(), torch.nan, err)
+        e = viz.plot_error_over_time({"mean keypoint error": err}, plots / f"error_{name}.png", title=name)
         listing["sequences"][name] = {"curve": saved(c), "error_over_time": saved(e)}
     return listing
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+#: the files of a report folder that :func:`write_report` owns (and removes when the report no longer lists them)
+_OWNED = (("plots", re.compile(r"(curve|error)_.+\.png")), (RESULTS_FOLDER, re.compile(r"\d{3,}_.+\.h5")))
+
+
+def write_report(out: str | os.PathLike, report: dict, records: list[SequenceRecord], plots: bool = True) -> dict:
+    """Write the report folder ``out``: ``per_sequence.csv``, ``plots/`` (when ``plots``) and ``report.json``.
+
+    ``report.json`` is removed first and written last; it gains ``plots`` (:func:`write_plots`, or None) and
+    ``files``: ``{path relative to out: {"bytes": n, "sha256": hex}}`` for the CSV, the plots and the sequences'
+    result files (``results/``). Plots (``plots/curve_*.png``, ``plots/error_*.png``) and result files
+    (``results/NNN_*.h5``) that the new report does not list are removed before ``report.json`` is written, so a
+    report never sits beside files of another one; other files in the folder are left alone.
+
+    Returns ``report`` (completed).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(out / "report.json")
+    sequences = report["sequences"]
+    report["plots"] = write_plots(out, sequences, records, report["overall"]) if plots else None
+    write_csv(out / "per_sequence.csv", sequences)
+    listed = ["per_sequence.csv"]
+    if report["plots"] is not None:
+        listed.append(report["plots"]["overall_curve"])
+        listed += [p for entry in report["plots"]["sequences"].values() for p in entry.values()]
+    listed += [s["result"] for s in sequences]
+    listed = [p for p in listed if p is not None]
+    keep = {str(Path(p)) for p in listed}
+    for folder, pattern in _OWNED:
+        d = out / folder
+        if not d.is_dir():
+            continue
+        for f in d.iterdir():
+            if pattern.fullmatch(f.name) and f.is_file() and str(Path(folder) / f.name) not in keep:
+                f.unlink()
+        with contextlib.suppress(OSError):
+            d.rmdir()  # only when nothing is left in it
+    report["files"] = {p: {"bytes": (out / p).stat().st_size, "sha256": _sha256(out / p)} for p in listed}
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+    return report
