@@ -4,9 +4,11 @@ dtypes, data far from the origin, and inverse kinematics on noisy, mis-scaled or
 import pytest
 import torch
 
+from torchhand.errors import DeviceError, DTypeError, ShapeError
 from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size, expected_voxels
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
+from torchhand.layout import PALM_T
 from torchhand.observe import voxels
 from torchhand.observe.simulate import SimulationConfig, simulate_voxels
 
@@ -79,3 +81,131 @@ def test_track_sparse_frame_keeps_the_previous_pose(model):
     assert not res.converged[0, 1:].any() and res.converged[0, 0]
     one = res.sequence(0)
     assert one.sparse.shape == (1, 3)
+
+
+# ---------------------------------------------------------------- no voxels at all: N = 0 (item 3)
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_ecm_without_any_voxel_slot(model, method):
+    """``points (B, 0, 3)`` (what ``simulate --drop 1.0`` writes; an IndexError in mixture.py before): every
+    frame is empty and keeps its start."""
+    init = model.clamp(random_poses(model, 2, seed=1, rot=0.3, trans=0.02))
+    pts = torch.zeros(2, 0, 3, dtype=torch.float64)
+    est, lw, info = ecm(model, pts, torch.zeros(2, 0, dtype=torch.bool), init, config=ECMConfig(method=method))
+    assert torch.equal(est, init) and torch.isfinite(lw).all()
+    assert info.empty.all() and not info.sparse.any() and not info.converged.any()
+    assert (info.loglik == 0).all() and (info.iterations == 0).all()
+
+
+def test_track_without_any_voxel_slot(model):
+    init = model.clamp(random_poses(model, 2, seed=1, rot=0.3, trans=0.02))
+    res = track(model, torch.zeros(2, 4, 0, 3, dtype=torch.float64), torch.zeros(2, 4, 0, dtype=torch.bool), init)
+    assert res.empty.all() and not res.sparse.any() and not res.converged.any()
+    assert torch.equal(res.pose, init[:, None].expand(2, 4, -1))
+    assert torch.isfinite(res.keypoints).all() and torch.isfinite(res.weights).all()
+    kp = model.fit_keypoints(model.keypoints(init))
+    res = track(
+        model,
+        torch.zeros(2, 3, 0, 3, dtype=torch.float64),
+        torch.zeros(2, 3, 0, dtype=torch.bool),
+        None,
+        model.keypoints(init),
+    )
+    assert torch.allclose(res.pose, kp[:, None].expand(2, 3, -1))
+
+
+def test_track_without_frames(model):
+    with pytest.raises(ShapeError, match="at least one frame"):
+        track(
+            model,
+            torch.zeros(1, 0, 5, 3, dtype=torch.float64),
+            torch.zeros(1, 0, 5, dtype=torch.bool),
+            model.rest_pose(1),
+        )
+
+
+# ---------------------------------------------------------------- mixed dtypes (item 6)
+def test_ecm_mixed_dtypes_are_a_dtype_error(model, model32):
+    truth = model.clamp(random_poses(model, 1, seed=6, rot=0.2, trans=0.01))
+    pts, mask, _ = _frames(model, truth)
+    # float64 points, float32 model (an untyped RuntimeError before)
+    with pytest.raises(DTypeError, match=r"points: expected torch.float32 like the model, got torch.float64"):
+        ecm(model32, pts, mask, truth.float())
+    # float32 points, float64 model
+    with pytest.raises(DTypeError, match=r"points: expected torch.float64 like the model, got torch.float32"):
+        ecm(model, pts.float(), mask, truth)
+    # float32 start with a float64 model and float64 points, and the reverse
+    with pytest.raises(DTypeError, match=r"init: expected torch.float64 like the model, got torch.float32"):
+        ecm(model, pts, mask, truth.float())
+    with pytest.raises(DTypeError, match=r"init: expected torch.float32 like the model, got torch.float64"):
+        ecm(model32, pts.float(), mask, truth)
+    lw = torch.full((1, 17), -(17.0**0.5))
+    with pytest.raises(DTypeError, match=r"log_weights: expected torch.float64"):
+        ecm(model, pts, mask, truth, lw)
+
+
+def test_track_mixed_dtypes(model, model32):
+    """Points must have the model's dtype (a DTypeError names both); the start (pose or keypoints) is cast to it,
+    as documented."""
+    truth = model.clamp(random_poses(model, 2, seed=6, rot=0.2, trans=0.01))
+    pts, mask, _ = _frames(model, truth)
+    with pytest.raises(DTypeError, match=r"points: expected torch.float32 like the model, got torch.float64"):
+        track(model32, pts[None], mask[None], truth[:1].float())
+    with pytest.raises(DTypeError, match=r"points: expected torch.float64 like the model, got torch.float32"):
+        track(model, pts[None].float(), mask[None], truth[:1])
+    a = track(model, pts[None], mask[None], truth[:1])
+    b = track(model, pts[None], mask[None], truth[:1].float())  # a float32 start, cast
+    assert b.pose.dtype == torch.float64 and torch.allclose(a.pose, b.pose, atol=1e-4)
+    c = track(model32, pts[None].float(), mask[None], truth[:1])  # a float64 start, cast
+    assert c.pose.dtype == torch.float32 and torch.isfinite(c.pose).all()
+    d = track(model, pts[None], mask[None], init_keypoints=model.keypoints(truth[:1]).float())
+    assert d.pose.dtype == torch.float64
+
+
+@pytest.mark.gpu
+def test_device_mismatch_stays_a_device_error(model):
+    truth = model.clamp(random_poses(model, 1, seed=6, rot=0.2, trans=0.01))
+    pts, mask, _ = _frames(model, truth)
+    with pytest.raises(DeviceError):
+        ecm(model, pts.cuda(), mask.cuda(), truth.cuda())
+    with pytest.raises(DeviceError):
+        ecm(model, pts, mask, truth.cuda())
+    with pytest.raises(DeviceError):
+        track(model, pts[None], mask[None], truth.cuda())
+
+
+# ---------------------------------------------------------------- far from the origin (item 9)
+def test_voxel_size_far_from_the_origin(model32):
+    """The spacing estimate at 100 m equals the one at the origin in float32 (10x too large before: 31 mm)."""
+    pts, mask, _ = _frames(model32, model32.rest_pose(1), 0.003)
+    at_origin = estimate_voxel_size(pts, mask)
+    for shift in (1.0, 5.0, 100.0, -100.0):
+        far = estimate_voxel_size(pts + torch.tensor([shift, 0.3 * shift, 0.0]), mask)
+        assert abs(far.item() - at_origin.item()) < 1e-5, shift
+
+
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_track_far_from_the_origin(model32, method):
+    """A jittered sequence tracked 100 m from the origin in float32 gives the keypoints of the same voxels
+    tracked near the origin (within 0.1 mm: 6 mm (exact) and 10 mm (paper) apart before).
+
+    "The same voxels": the shifted sequence minus the shift, which is exact. Shifting the data by 100 m in
+    float32 rounds each coordinate to 7.6 um; that rounding is in the data, and a perturbation of that size at
+    the origin moves this estimator's result by up to 0.8 mm (exact) or 3.6 mm (paper) already, its stopping
+    rule (``ECMConfig.tol``, ``step_tol``) being far looser than that: the looser bound below is that.
+    """
+    from torchhand.hand import motions
+
+    gt = motions.wave(model32, 50)[:12:2]
+    pts, mask, _ = simulate_voxels(model32, gt, SimulationConfig(jitter=0.001, seed=3))
+    shift = torch.tensor([100.0, 0.0, 0.0])
+    far = pts + shift
+    far_init = gt[:1].clone()
+    far_init[:, PALM_T] += shift
+    config = ECMConfig(method=method)
+    res_far = track(model32, far[None], mask[None], far_init, config=config)
+    res_near = track(model32, (far - shift)[None], mask[None], gt[:1], config=config)
+    res_orig = track(model32, pts[None], mask[None], gt[:1], config=config)
+    assert torch.equal(res_far.iterations, res_near.iterations)
+    assert (res_far.keypoints - shift - res_near.keypoints).norm(dim=-1).max() < 1e-4
+    assert torch.allclose(res_far.pose[..., PALM_T] - shift, res_near.pose[..., PALM_T], atol=1e-4)
+    assert (res_far.keypoints - shift - res_orig.keypoints).norm(dim=-1).max() < (1e-3 if method == "exact" else 4e-3)

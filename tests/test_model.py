@@ -1,3 +1,5 @@
+import warnings
+
 import pytest
 import torch
 
@@ -219,3 +221,97 @@ def test_float32_to_float64_keeps_no_float32_rounding(model64):
         assert torch.equal(dict(moved.named_buffers())[name], buf), name
     p = random_poses(model64, 3, seed=5)
     assert torch.equal(moved.keypoints(p), model64.keypoints(p))
+
+
+def _noisy_sets(model, n, seed=0, noise=0.003):
+    """Keypoints of ``n`` random in-limit poses with a random palm placement, plus Gaussian noise (m)."""
+    pose = random_poses(model, n, seed=seed, rot=0.5, trans=0.1)
+    g = torch.Generator().manual_seed(seed + 1)
+    clean = model.keypoints(pose)
+    return clean + noise * torch.randn(clean.shape, generator=g, dtype=torch.float64).to(clean.dtype)
+
+
+def _rms(model, pose, keypoints):
+    return ((model.keypoints(pose) - keypoints) ** 2).sum(-1).mean(-1).sqrt()
+
+
+def test_fit_keypoints_noisy_sets_converge(model32):
+    """Noisy keypoints (3 mm) cannot be fitted to the absolute tolerance: the fit stops on the relative cost
+    decrease, converged, after a few iterations (23 on average and up to 100 before), at the residual that 100
+    iterations without the relative stop reach (within 1%)."""
+    k = _noisy_sets(model32, 120, seed=3)
+    fit, info = model32.fit_keypoints(k, return_info=True)
+    ref = model32.fit_keypoints(k, rtol=0.0, step_tol=0.0, max_iters=40)
+    assert info.converged.all()
+    assert info.iterations.float().mean() < 12
+    rms, rms_ref = _rms(model32, fit, k), _rms(model32, ref, k)
+    assert (rms <= rms_ref * 1.01 + 1e-6).all() and rms.mean() <= rms_ref.mean() * 1.001
+    # keypoints of a slightly different hand: the same
+    other = HandModel.from_shape(HandShape().scaled(0.93)).keypoints(random_poses(model32, 60, seed=4, trans=0.1))
+    fit, info = model32.fit_keypoints(other, return_info=True)
+    assert info.converged.all() and info.iterations.float().mean() < 12
+    rms_ref = _rms(model32, model32.fit_keypoints(other, rtol=0.0, step_tol=0.0, max_iters=40), other)
+    assert (_rms(model32, fit, other) <= rms_ref * 1.01 + 1e-6).all()
+
+
+def test_fit_keypoints_exact_sets_as_before(model64):
+    """Exact keypoints still stop on the absolute tolerance: the relative stop changes nothing for them."""
+    k = model64.keypoints(random_poses(model64, 64, seed=5, rot=0.5, trans=0.1))
+    fit, info = model64.fit_keypoints(k, return_info=True)
+    old = model64.fit_keypoints(k, rtol=1e-7, step_tol=1e-9)
+    assert info.converged.all() and (_rms(model64, fit, k) < 1e-5 * 3**0.5).all()  # the tolerance is per coordinate
+    assert (model64.keypoints(fit) - model64.keypoints(old)).norm(dim=-1).max() < 1e-7
+    fit = model64.fit_keypoints(k, tolerance=1e-9)
+    assert (_rms(model64, fit, k) < 1e-8).all()  # sub-micrometre when asked
+
+
+def test_fit_keypoints_far_from_the_origin(model32):
+    """Keypoints 100 m away (float32) fit as the same keypoints near the origin: the same joint angles and
+    rotation, the palm moved by the shift (to float32's 7.6 um there). Before, the fit ran on the far coordinates
+    and its keypoints differed by up to 0.03 mm."""
+    k = model32.keypoints(random_poses(model32, 32, seed=6, rot=0.5, trans=0.05))
+    shift = torch.tensor([100.0, -50.0, 0.0])
+    far = k + shift
+    fit_far = model32.fit_keypoints(far)
+    fit_near = model32.fit_keypoints(far - shift)  # the same float32 keypoints, near the origin (exact shift)
+    assert torch.equal(fit_far[:, 3:], fit_near[:, 3:])
+    assert torch.allclose(fit_far[:, :3], fit_near[:, :3] + shift, rtol=0, atol=8e-6)
+    assert (model32.keypoints(fit_near) - k).norm(dim=-1).mean() < 1e-4
+
+
+def test_fit_keypoints_scale_and_side_checks(model64):
+    """Keypoints in millimetres, or of the other side's hand, are an error when most sets are; a warning with
+    the count when a few are; noisy keypoints of the right hand and size pass silently."""
+    k = _noisy_sets(model64, 8, seed=7)
+    scale, side = model64.keypoint_scale_and_side(k)
+    assert ((scale - 1).abs() < 0.1).all() and (side > 0.5).all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model64.fit_keypoints(k)
+        model64.fit_keypoints(HandModel.from_shape(HandShape().scaled(0.85), dtype=torch.float64).keypoints(
+            random_poses(model64, 8, seed=8)))  # fmt: skip
+    with pytest.raises(ModelError, match=r"8 of 8 sets .* 999x its bones .* millimetres"):
+        model64.fit_keypoints(k * 1000)
+    mirror = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    with pytest.raises(ModelError, match=r"8 of 8 sets are the mirror image of the model's right hand.*'left'"):
+        model64.fit_keypoints(k * mirror)
+    # a left model takes the mirrored keypoints
+    left = HandModel(side="left", dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit = left.fit_keypoints(k * mirror)
+    assert (_rms(left, fit, k * mirror) < 0.006).all()
+    with pytest.raises(ModelError, match="mirror image of the model's left hand"):
+        left.fit_keypoints(k)
+    # a few bad sets: a warning that counts them, and every set is fitted
+    bad = k.clone()
+    bad[2] *= 1000
+    bad[5] *= mirror
+    with pytest.warns(UserWarning, match="1 of 8 sets") as record:
+        fit = model64.fit_keypoints(bad)
+    assert len(record) == 2 and fit.shape == (8, 27) and torch.isfinite(fit).all()
+    # value checks off: no check
+    from torchhand.errors import value_checks
+
+    with value_checks(False):
+        model64.fit_keypoints(k * 1000, max_iters=2)

@@ -93,6 +93,25 @@ def test_batched_equals_singles():
         assert i1.damping[0] == info.damping[i]
 
 
+def test_compaction_keeps_every_result():
+    """With ``compact_fraction`` the batch shrinks to the elements still iterating (``fn`` sees their rows); every
+    element's point, cost, iterations and flags are the ones without it."""
+    g = torch.Generator().manual_seed(0)
+    x0 = torch.randn(12, 2, generator=g, dtype=torch.float64) * 1.5
+    seen = []
+
+    def fn_rows(x, rows):
+        seen.append(rows.clone())
+        assert x.shape[0] == rows.shape[0]
+        return _rosenbrock(x)
+
+    x, info = gauss_newton(_rosenbrock, x0, max_iters=100)
+    xc, ic = gauss_newton(fn_rows, x0, max_iters=100, compact_fraction=0.9)
+    assert torch.equal(seen[0], torch.arange(12)) and len(seen[-1]) < 12  # it compacted
+    assert torch.equal(xc, x) and torch.equal(ic.cost, info.cost) and torch.equal(ic.iterations, info.iterations)
+    assert torch.equal(ic.converged, info.converged) and torch.equal(ic.damping, info.damping)
+
+
 def test_hard_element_does_not_stop_or_slow_the_others():
     """An element that never converges (its cost ``exp(-2x)`` falls by the same factor at every step) leaves the
     others' results, iteration counts and damping as they are alone."""

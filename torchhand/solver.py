@@ -276,6 +276,7 @@ def gauss_newton(
     damping_down: float = SOLVER_DAMPING.down,
     damping_up: float = SOLVER_DAMPING.up,
     damping_floor: float = SOLVER_DAMPING.floor,
+    compact_fraction: float = 0.0,
 ) -> tuple[torch.Tensor, SolverInfo]:
     """Minimise ``0.5 |r(x)|^2`` per batch element from ``x0 (B, D)``.
 
@@ -291,6 +292,10 @@ def gauss_newton(
         cost_tol: an element whose cost falls to this is done (the residual is as small as it needs to be).
         damping_down, damping_up: factors applied to the damping after an accepted / a rejected step;
             damping_floor: the smallest damping (the defaults are :data:`SOLVER_DAMPING`).
+        compact_fraction: once fewer than this fraction of the working batch is still iterating, the batch is
+            compacted to those elements, so a few slow ones do not keep the whole batch iterating (0: never).
+            With it ``fn`` is called as ``fn(x, rows)``: ``rows (B',)`` are the batch indices of the elements
+            that ``x (B', D)`` holds. Every element's iterations are the same as without it.
 
     Returns:
         ``x (B, D)`` and a :class:`SolverInfo`. A step is only accepted when it does not raise the cost, so the
@@ -304,14 +309,21 @@ def gauss_newton(
             return x
         return torch.maximum(torch.minimum(x, upper), lower)
 
+    compact = compact_fraction > 0
+    rows = torch.arange(x0.shape[0], device=x0.device)  # the batch indices of the working set
+
+    def evaluate(x):
+        return fn(x, rows) if compact else fn(x)
+
     x = clamp(x0)
-    r, J = fn(x)
+    r, J = evaluate(x)
     cost = _half_squared_norm(r)
     state = lm_start(x, policy, cost, r, J, converged=cost <= cost_tol)
+    out = state.select(rows) if compact else state  # the whole batch's outcome (a copy, written back to)
     for _ in range(max_iters):
         dx = lm_step(state, lower, upper)
         x_new = clamp(retract(state.x_accepted, dx))
-        r_new, J_new = fn(x_new)
+        r_new, J_new = evaluate(x_new)
         cost_new = _half_squared_norm(r_new)
         active, cost_old = state.active, state.cost
         state, accept = lm_update(state, x_new, cost_new, r_new, J_new, policy)
@@ -321,4 +333,17 @@ def gauss_newton(
         state.converged = done | (state.cost <= cost_tol)
         if bool(state.converged.all()):
             break
+        if compact and int(state.active.sum()) < compact_fraction * len(rows):
+            _write_back(out, rows, state)
+            keep = state.active.nonzero().squeeze(1)
+            rows, state = rows[keep], state.select(keep)
+    if compact:
+        _write_back(out, rows, state)
+        state = out
     return state.x_accepted, state.info()
+
+
+def _write_back(out: LMState, rows: torch.Tensor, state: LMState) -> None:
+    """Copy the outcome of the working set ``state`` into ``out`` at the batch indices ``rows``."""
+    for name in ("x_accepted", "cost", "damping", "iterations", "converged"):
+        getattr(out, name)[rows] = getattr(state, name)

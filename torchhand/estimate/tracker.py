@@ -133,9 +133,9 @@ def track(
         if init_keypoints.shape[0] != S:
             raise ShapeError(f"init_keypoints: expected {S} sets, got {init_keypoints.shape[0]}")
         check_same_device(init_keypoints, model.lower, names=("init_keypoints", "model"))
-    # track near the origin: everything in a frame shifted by each sequence's offset, added back at the end
+    # track near the origin: every frame shifted by its sequence's offset (frame by frame, no copy of the whole
+    # sequence), added back to the results at the end
     offset = sequence_offset(points, mask)  # (S, 3)
-    points = points - offset[:, None, None]
     if init_pose is not None:
         pose = model.clamp(init_pose.to(model.dtype))
         pose[:, PALM_T] = pose[:, PALM_T] - offset
@@ -152,7 +152,7 @@ def track(
         start = pose
         if velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
-        new_pose, new_lw, info = ecm(model, points[:, t], mask[:, t], start, log_weights, config)
+        new_pose, new_lw, info = ecm(model, points[:, t] - offset[:, None], mask[:, t], start, log_weights, config)
         # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
         skip = info.empty | info.sparse
         new_pose = torch.where(skip[:, None], pose, new_pose)
