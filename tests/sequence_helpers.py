@@ -8,8 +8,9 @@ from types import SimpleNamespace
 import torch
 
 from torchhand.data.sequence import SequenceData, write_sequence
+from torchhand.layout import PARAM_NAMES as LAYOUT_PARAM_NAMES
 
-PARAM_NAMES = [f"theta_{i}" for i in range(24)] + ["c_x", "c_y", "c_z"]
+PARAM_NAMES = list(LAYOUT_PARAM_NAMES)  # the model's pose layout: track and eval check a file's names against it
 FIELDS = (
     "cameras_K",
     "cameras_T_cam_world",

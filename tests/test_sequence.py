@@ -89,7 +89,8 @@ def test_read_sequence_frame(tmp_path):
         (lambda s: s.points.__setitem__((1, 2, 0), float("nan")), "points.*NaN"),
         (lambda s: setattr(s, "param_names", PARAM_NAMES[:5]), "param_names"),
         (lambda s: setattr(s, "keypoints", s.keypoints[:, :20]), r"keypoints.*\(T 21 3\)"),
-        (lambda s: setattr(s, "labels", s.labels + 200), r"labels.*\[-1, 127\]"),
+        (lambda s: setattr(s, "labels", s.labels + 200), r"labels.*\[-1, 15\]"),
+        (lambda s: setattr(s, "labels", s.labels.clamp(max=15) + 1), r"labels.*\[-1, 15\], got \[0, 16\]"),
         (lambda s: setattr(s, "cameras_K", s.cameras_K[:1]), r"C = 1"),
         (lambda s: s.meta.__setitem__("format", "x"), "reserved"),
         (lambda s: s.meta.__setitem__("bad", [1, 2]), "string or a number"),
@@ -146,6 +147,57 @@ def test_read_rejects_bad_file(tmp_path, fn, match):
     with pytest.raises(FileFormatError, match=match) as info:
         read_sequence(path)
     assert str(path) in str(info.value)
+
+
+def _set(f, name, index, value):
+    data = f[name][()]
+    data[index] = value
+    f[name][...] = data
+
+
+@pytest.mark.parametrize(
+    ("fn", "match"),
+    [
+        (lambda f: _set(f, "labels", (0, 0), 16), r"/labels: expected segment indices in \[-1, 15\], got \[-1, 16\]"),
+        (
+            lambda f: _set(f, "cameras/K", (1, 0, 0), 0.0),
+            r"/cameras: K: expected positive focal lengths.*camera\(s\) \[1\]",
+        ),
+        (lambda f: _set(f, "cameras/K", (0, 1, 1), -500.0), "positive focal lengths"),
+        (lambda f: _set(f, "cameras/T_cam_world", (0, 0, 0), 2.0), r"/cameras: T_cam_world: expected a rotation"),
+        (lambda f: _set(f, "cameras/T_cam_world", (1, 3, 0), 1.0), "bottom row"),
+    ],
+)
+def test_nonsense_read_rejects_labels_and_cameras_naming_the_file(tmp_path, fn, match):
+    """Labels above 15, a zero (or negative) focal length and a non-rigid T_cam_world used to pass read_sequence and
+    fail later without the file's name; they are rejected on read (and on write) naming it."""
+    path = tmp_path / "s.h5"
+    seq = write_valid(path)
+    seq.labels[0, 0] = -1
+    write_sequence(path, seq)
+    edit(path, fn)
+    with pytest.raises(FileFormatError, match=match) as info:
+        read_sequence(path)
+    assert str(info.value).startswith(f"{path}: ")
+    bad = read_sequence_unchecked(path)
+    with pytest.raises(FileFormatError, match=match.split(": ", 1)[-1][:20]):
+        write_sequence(tmp_path / "again.h5", bad)
+    assert not (tmp_path / "again.h5").exists()
+
+
+def read_sequence_unchecked(path) -> SequenceData:
+    """The datasets of a sequence file as they are, without the reader's checks."""
+    with h5py.File(path) as f:
+        get = {k: torch.from_numpy(f[k][()]) for k in ("silhouettes", "points", "mask", "pose", "keypoints")}
+        return SequenceData(
+            cameras_K=torch.from_numpy(f["cameras/K"][()]),
+            cameras_T_cam_world=torch.from_numpy(f["cameras/T_cam_world"][()]),
+            image_size=torch.from_numpy(f["cameras/image_size"][()]),
+            labels=torch.from_numpy(f["labels"][()]).long(),
+            voxel_size=0.003,
+            param_names=list(PARAM_NAMES),
+            **get,
+        )
 
 
 def test_reads_attributes_written_by_other_tools(tmp_path):

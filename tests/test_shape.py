@@ -77,3 +77,22 @@ def test_from_keypoints_bad_input():
         HandShape.from_keypoints(torch.zeros(20, 3))
     with pytest.raises(ModelError):
         HandShape.from_keypoints(torch.full((21, 3), float("nan")))
+
+
+def test_item5_a_scaled_hand_is_named_for_its_scale_and_known_by_its_values():
+    """``scaled()`` kept the name "default", so files could not tell a 0.85x hand from the default one; now the
+    name says the scale, and a hand's identity is its values (``same_shape``), not its name."""
+    default = HandShape()
+    small = default.scaled(0.85)
+    assert small.name == "default_x0.85" and default.scaled(1.1, name="big").name == "big"
+    assert small.scaled(2.0).name == "default_x0.85_x2"
+    assert not small.same_shape(default) and small.same_shape(HandShape.from_dict({**small.to_dict(), "name": "x"}))
+    assert default.same_shape(default.scaled(1.0)) and default.scaled(1.0).name == "default_x1"
+    assert 'name="torchhand_right_default_x0.85"' in small.to_urdf()
+
+
+def test_shape_file_errors_name_the_file(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "torchhand.shape", "lengths": [[1, 2]]}')
+    with pytest.raises(TorchhandError, match="bad.json"):
+        HandShape.load(bad)

@@ -17,6 +17,7 @@ from torchhand.errors import (
     ModelError,
     NonFiniteError,
     ObservationError,
+    OutputError,
     ShapeError,
     TorchhandError,
 )
@@ -70,4 +71,5 @@ __all__ = [
     "ModelError",
     "FileFormatError",
     "ObservationError",
+    "OutputError",
 ]

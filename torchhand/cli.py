@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 
 from torchhand import __version__
-from torchhand.errors import TorchhandError
+from torchhand.errors import TorchhandError, check_device, check_output
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
 
 __all__ = ["main", "build_parser"]
@@ -36,6 +37,8 @@ def _run_model(args: argparse.Namespace) -> int:
     from torchhand.atomic import atomic_write_text
     from torchhand.hand.model import HandModel
 
+    if args.urdf_out:
+        check_output(args.urdf_out, [args.hand], what="--urdf-out")
     model = HandModel.load(args.hand, side=args.side)
     lower, upper = model.lower.tolist(), model.upper.tolist()
     vol = model.segment_volumes.tolist()
@@ -83,7 +86,7 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--motion", choices=["wave", "random", "open", "fist", "pinch", "point"], default="wave")
     src.add_argument("--poses", metavar="POSES.npy", help="a (T, 27) array of poses")
-    p.add_argument("--frames", type=int, default=50, help="number of frames (ignored with --poses)")
+    p.add_argument("--frames", type=int, default=50, help="number of frames (ignored with --poses; the wave: >= 5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cameras", type=int, default=8)
     p.add_argument("--rig", metavar="RIG.json", help="a camera rig file (Cameras.save) instead of the default rig")
@@ -107,46 +110,94 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="SEQ.h5")
 
 
+def _read_poses(path: str):
+    """A ``(T, 27)`` pose array from a ``.npy`` file (numbers only: nothing is unpickled)."""
+    import numpy as np
+
+    advice = "expected a .npy file of a (T, 27) float array, as numpy.save writes it"
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise CliError(f"cannot read poses from {path!r}: no such file") from None
+    except IsADirectoryError:
+        raise CliError(f"cannot read poses from {path!r}: it is a folder") from None
+    except (OSError, ValueError, EOFError):
+        raise CliError(f"cannot read poses from {path!r}: not a NumPy array file ({advice})") from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive
+        arr.close()
+        raise CliError(f"cannot read poses from {path!r}: an .npz archive ({advice})")
+    return arr
+
+
 def _load_poses(args, model):
     from torchhand.hand import motions
 
     if args.poses:
-        import numpy as np
+        import torch
 
+        from torchhand.layout import JOINTS
+
+        arr = _read_poses(args.poses)
         try:
-            arr = np.load(args.poses)
-        except (OSError, ValueError) as e:
-            raise CliError(f"cannot read poses from {args.poses!r}: {e}") from e
-        return motions.from_array(model, arr)
-    if args.frames < 1:
-        raise CliError(f"--frames must be >= 1, got {args.frames}")
+            poses = motions.from_array(model, arr)
+        except TorchhandError as e:
+            raise CliError(f"{args.poses}: {e}") from None
+        given = torch.as_tensor(arr, dtype=torch.float64)[:, JOINTS]
+        moved = (poses.detach().cpu().double()[:, JOINTS] - given).abs() > 1e-6
+        if bool(moved.any()):
+            _warn(
+                args,
+                f"{args.poses}: {int(moved.any(1).sum())} of {poses.shape[0]} frames have joint angles outside the "
+                f"hand's limits ({int(moved.sum())} values): clamped onto the limits",
+            )
+        return poses
     if args.motion == "wave":
-        return motions.wave(model, max(args.frames, 5))
+        return motions.wave(model, args.frames)
     if args.motion == "random":
         return motions.random_motion(model, args.frames, seed=args.seed)
     return motions.static(model, args.motion, args.frames)
 
 
+def _simulation_config(args: argparse.Namespace):
+    from torchhand.observe.simulate import SimulationConfig
+
+    if not args.poses:
+        least = 5 if args.motion == "wave" else 1
+        if args.frames < least:
+            raise CliError(f"--frames: the {args.motion} motion needs at least {least} frame(s), got {args.frames}")
+    try:
+        return SimulationConfig(
+            voxel_size=args.voxel_size, voxels=args.voxels, cameras=args.cameras, resolution=args.resolution,
+            distance=args.distance, jitter=args.jitter, outliers=args.outliers, drop=args.drop, wrist=args.wrist,
+            erode=args.erode, dilate=args.dilate, flip=args.flip, missing_camera=args.missing_camera,
+            min_cameras=args.min_cameras, seed=args.seed,
+        )  # fmt: skip
+    except TorchhandError as e:  # name the flag: "voxel_size: ..." -> "--voxel-size: ..."
+        raise CliError(_flag_message(str(e))) from None
+
+
+def _flag_message(message: str) -> str:
+    """A config error ``"name: ..."`` as the command-line flag ``"--name: ..."``."""
+    name, sep, rest = message.partition(":")
+    return f"--{name.replace('_', '-')}:{rest}" if sep and name.isidentifier() else message
+
+
 def _run_simulate(args: argparse.Namespace) -> int:
     from torchhand.data.sequence import write_sequence
-    from torchhand.hand.model import HandModel
-    from torchhand.observe.simulate import SimulationConfig
-    from torchhand.pipeline import simulate_sequence
+    from torchhand.pipeline import HandSpec, simulate_sequence
 
-    model = HandModel.load(args.hand, side=args.side).to(args.device)
+    device = check_device(args.device)
+    cfg = _simulation_config(args)
+    check_output(args.out, [args.poses, args.rig, args.hand], what="--out")
+    spec = HandSpec.load(args.hand, side=args.side)
+    model = spec.model().to(device)
     poses = _load_poses(args, model)
-    cfg = SimulationConfig(
-        voxel_size=args.voxel_size, voxels=args.voxels, cameras=args.cameras, resolution=args.resolution,
-        distance=args.distance, jitter=args.jitter, outliers=args.outliers, drop=args.drop, wrist=args.wrist,
-        erode=args.erode, dilate=args.dilate, flip=args.flip, missing_camera=args.missing_camera,
-        min_cameras=args.min_cameras, seed=args.seed,
-    )  # fmt: skip
     cameras = None
     if args.rig:
         from torchhand.observe.cameras import Cameras
 
         cameras = Cameras.load(args.rig)
-    seq = simulate_sequence(model, poses, cfg, cameras=cameras)
+    seq = simulate_sequence(model, poses, cfg, cameras=cameras, hand=spec)
     write_sequence(args.out, seq)
     n = "no" if seq.mask is None else f"{seq.mask.sum(1).float().mean():.0f} mean"
     n_cams = seq.cameras_K.shape[0]
@@ -157,23 +208,55 @@ def _run_simulate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- carve
 def _add_carve(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequence", metavar="SEQ.h5")
-    p.add_argument("--out", required=True, metavar="OUT.h5")
+    dest = p.add_mutually_exclusive_group(required=True)
+    dest.add_argument("--out", metavar="OUT.h5", help="the carved sequence file (not SEQ.h5 itself)")
+    dest.add_argument(
+        "--in-place", action="store_true", help="replace SEQ.h5's voxels, keeping its other datasets and attributes"
+    )
     p.add_argument("--voxel-size", type=float, default=0.003)
     p.add_argument("--min-cameras", type=int, default=None)
     p.add_argument("--dilate", type=int, default=1, help="silhouette dilation before carving (pixels)")
     p.add_argument("--device", default="cpu")
 
 
+def _check_voxel_size(value: float) -> None:
+    from torchhand.observe.simulate import check_voxel_size
+
+    check_voxel_size(value, "--voxel-size")
+
+
 def _run_carve(args: argparse.Namespace) -> int:
-    from torchhand.data.sequence import read_sequence, write_sequence
+    from torchhand.data.sequence import foreign_objects, read_sequence, write_sequence
     from torchhand.pipeline import with_carved_voxels
 
+    device = check_device(args.device)
+    _check_voxel_size(args.voxel_size)
+    if args.min_cameras is not None and args.min_cameras < 1:
+        raise CliError(f"--min-cameras: expected >= 1, got {args.min_cameras}")
+    if args.dilate < 0:
+        raise CliError(f"--dilate: expected >= 0 pixels, got {args.dilate}")
+    target = args.sequence if args.in_place else args.out
+    check_output(target, [] if args.in_place else [args.sequence], what="--out")
     seq = read_sequence(args.sequence)
     if seq.silhouettes is None:
         raise CliError(f"{args.sequence} has no /silhouettes to carve")
-    out = with_carved_voxels(seq, args.voxel_size, args.min_cameras, args.dilate, args.device)
-    write_sequence(args.out, out)
-    print(f"wrote {args.out}: {out.num_frames} frames, {out.mask.sum(1).float().mean():.0f} mean voxels per frame")
+    if args.in_place:
+        foreign = foreign_objects(args.sequence)
+        if foreign:
+            raise CliError(
+                f"{args.sequence}: holds {', '.join(foreign)}, which the sequence format does not know and a rewrite "
+                "would lose: carve into another file with --out"
+            )
+    out = with_carved_voxels(seq, args.voxel_size, args.min_cameras, args.dilate, device)
+    write_sequence(target, out)
+    labels = ""
+    if seq.labels is not None:
+        labels = "; labels kept" if out.labels is not None else "; labels dropped: they label the old voxels"
+    how = f"carved {target} in place" if args.in_place else f"wrote {target}"
+    print(
+        f"{how}: {out.num_frames} frames, {out.mask.sum(1).float().mean():.0f} mean voxels per frame "
+        f"(visual hull, voxel size {args.voxel_size:g} m{labels})"
+    )
     return 0
 
 
@@ -183,8 +266,7 @@ def _add_track(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, metavar="RESULT.h5")
     p.add_argument("--init", choices=["pose", "keypoints"], default="pose")
     p.add_argument("--method", choices=["exact", "paper"], default="exact")
-    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
-    p.add_argument("--side", choices=["right", "left"], default="right")
+    _add_hand_choice(p)
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
     p.add_argument(
@@ -195,17 +277,35 @@ def _add_track(p: argparse.ArgumentParser) -> None:
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
 
 
+def _add_hand_choice(p: argparse.ArgumentParser) -> None:
+    """``--hand``, ``--side`` and ``--override-hand`` of the commands that track files (track, eval)."""
+    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON (default: the hand the file records)")
+    p.add_argument(
+        "--side", choices=["right", "left"], default=None, help="default: the file's (right for a file without one)"
+    )
+    p.add_argument(
+        "--override-hand",
+        action="store_true",
+        help="track with --hand/--side even where they contradict the hand the file records",
+    )
+
+
 def _run_track(args: argparse.Namespace) -> int:
     import time
 
     from torchhand.data.result import write_result
     from torchhand.estimate import ECMConfig, track
     from torchhand.eval.metrics import mean_keypoint_error
-    from torchhand.hand.model import HandModel
-    from torchhand.pipeline import load_for_tracking, stack_inputs
+    from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
 
-    model = HandModel.load(args.hand, side=args.side).to(args.device)
-    item = load_for_tracking(args.sequence, args.init, args.voxel_size, args.device)
+    device = check_device(args.device)
+    _check_voxel_size(args.voxel_size)
+    check_output(args.out, [args.sequence, args.hand], what="--out")
+    asked = HandSpec.load(args.hand, side=args.side or "right") if args.hand else None
+    item = load_for_tracking(
+        args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
+    )
+    model = item.hand.model().to(device)
     points, mask, start = stack_inputs([item], args.init, model.device, model.dtype)
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
     t0 = time.perf_counter()
@@ -213,16 +313,29 @@ def _run_track(args: argparse.Namespace) -> int:
     dt = time.perf_counter() - t0
     write_result(
         args.out, res,
-        {"method": args.method, "hand": model.description.name, "side": model.side, "init": args.init,
-         "outliers": int(not args.no_outliers), "source": str(args.sequence)},
+        {"method": args.method, **item.hand.attrs(), "init": args.init, "outliers": int(not args.no_outliers),
+         "source": str(args.sequence)},
     )  # fmt: skip
     T = res.pose.shape[1]
+    empty = res.empty[0].cpu()
     msg = f"wrote {args.out}: {T} frames in {dt:.2f} s ({T / dt:.1f} frames/s), method {args.method}"
     if item.sequence.keypoints is not None:
-        err = mean_keypoint_error(res.keypoints[0].cpu(), item.sequence.keypoints) * 1e3
-        msg += f", mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)"
+        err = (mean_keypoint_error(res.keypoints[0].cpu(), item.sequence.keypoints) * 1e3)[~empty]  # scored frames
+        if err.numel():
+            msg += f", mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)"
+        else:
+            msg += ", no keypoint error: no frame had voxels"
     print(msg)
+    _print_frame_flags(int(empty.sum()), int(res.sparse[0].sum()), T)
     return 0
+
+
+def _print_frame_flags(empty: int, sparse: int, frames: int) -> None:
+    """The lines of ``track`` and ``eval`` about frames without (or with too few) voxels, when there are any."""
+    if empty:
+        print(f"{empty} of {frames} frames had no voxels (left out of the keypoint error)")
+    if sparse:
+        print(f"{sparse} of {frames} frames had far fewer voxels than the hand predicts (sparse, not fitted)")
 
 
 # ---------------------------------------------------------------------------------------------- eval
@@ -242,9 +355,13 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
                    help="float64 (default) makes results independent of batching; float32 is faster")  # fmt: skip
     p.add_argument("--batch-size", type=int, default=32, help="sequences tracked together (0: all)")
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving files without /points")
-    p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
-    p.add_argument("--side", choices=["right", "left"], default="right")
+    _add_hand_choice(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the stored results (REPORT_DIR/results) of sequences whose file and settings are unchanged",
+    )
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -252,22 +369,40 @@ def _run_eval(args: argparse.Namespace) -> int:
 
     if args.batch_size < 0:
         raise CliError(f"--batch-size must be >= 0, got {args.batch_size}")
+    _check_voxel_size(args.voxel_size)
     cfg = EvalConfig(
         inputs=list(args.inputs), out=args.out, method=args.method, outliers=not args.no_outliers, init=args.init,
         velocity=not args.no_velocity, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
-        voxel_size=args.voxel_size, hand=args.hand, side=args.side, plots=not args.no_plots,
+        voxel_size=args.voxel_size, hand=args.hand, side=args.side, override_hand=args.override_hand,
+        plots=not args.no_plots, resume=args.resume,
     )  # fmt: skip
     report = evaluate(cfg)
     if report is None:  # a torchrun process other than rank 0
         return 0
     m, t = report["overall"]["metrics"], report["timing"]
+    score = "no keypoint error" if m["mean_mm"] is None else f"mean keypoint error {m['mean_mm']:.2f} mm"
+    auc = "" if m["auc"] is None else f", AUC {m['auc']:.3f}"
     msg = (
         f"wrote {args.out}/report.json: {report['overall']['sequences']} sequences, {m['frames']} frames, "
-        f"mean keypoint error {m['mean_mm']:.2f} mm, AUC {m['auc']:.3f}, {t['frames_per_second']:.1f} frames/s"
+        f"{score}{auc}, {t['frames_per_second']:.1f} frames/s"
     )
+    failed = report["overall"]["failed"]
+    if failed:
+        msg += f", {len(failed)} failed"
+    if t.get("resumed_sequences"):
+        msg += f", {t['resumed_sequences']} resumed"
     if report["skipped"]:
         msg += f", {len(report['skipped'])} skipped"
     print(msg)
+    _print_frame_flags(m["empty_frames"], m["sparse_frames"], m["frames"])
+    for s in report["sequences"]:
+        if s["status"] == "failed":
+            print(f"failed {s['path']}: {s['reason']}")
+    for skipped in report["skipped"]:  # each file and why (the reason without the path it often repeats)
+        print(f"skipped {skipped['path']}: {skipped['reason'].replace(skipped['path'] + ': ', '', 1)}")
+    if not m["scored_frames"]:  # the report says what happened; nothing was measured
+        print("torchhand eval: error: no sequence had a frame with voxels to score", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -287,6 +422,7 @@ def _run_demo(args: argparse.Namespace) -> int:
         raise CliError(f"--frames must be between 5 and 50, got {args.frames}")
     if args.cameras < 2:
         raise CliError(f"--cameras must be >= 2, got {args.cameras}")
+    _check_voxel_size(args.voxel_size)
     run_demo(DemoConfig(args.out, args.device, args.frames, args.voxel_size, args.cameras))
     return 0
 
@@ -311,9 +447,12 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
 
 
 def _run_bench(args: argparse.Namespace) -> int:
-    from torchhand.bench.runner import bench, parse_suites
+    from torchhand.bench.runner import bench, default_json_path, parse_suites
 
     suites = parse_suites(args.suite)
+    check_device(args.device)
+    check_output(args.out, folder=True, what="--out")
+    check_output(args.json or default_json_path(suites, args.device, args.out), what="--json")
     bench(suites, args.device, quick=args.quick, json_path=args.json, out_dir=args.out, threads=args.threads)
     return 0
 
@@ -334,8 +473,15 @@ COMMANDS = [
 ]
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line, like the commands' errors (``--help`` has the rest)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="torchhand",
         description="Hand pose estimation from voxel data by Expectation-Constrained-Maximization.",
     )
@@ -354,14 +500,57 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2
+    previous = _sigterm_like_ctrl_c()
     try:
-        return int(args._run(args) or 0)
+        return int(_run_showing_warnings(args) or 0)
     except (TorchhandError, CliError, OSError) as e:
         print(f"torchhand {args.command}: error: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"torchhand {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM as atomic.Interrupted: temporary files are removed
+        signum = int(getattr(e, "signum", signal.SIGINT))
+        word = "terminated" if signum == signal.SIGTERM else "interrupted"
+        print(f"torchhand {args.command}: {word}", file=sys.stderr)
+        return 128 + signum  # 130 for SIGINT, 143 for SIGTERM, as the shell reports a process killed by them
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _sigterm_like_ctrl_c():
+    """Handle SIGTERM like Ctrl-C while a command runs (an exception, so that writes clean up); returns the
+    previous handler (None when not in the main thread, where handlers cannot be set)."""
+    from torchhand.atomic import raise_interrupted
+
+    try:
+        return signal.signal(signal.SIGTERM, raise_interrupted)
+    except ValueError:
+        return None
+
+
+def _warn(args: argparse.Namespace, message: str) -> None:
+    """A warning of the command: one line on stderr, the run goes on."""
+    print(f"torchhand {args.command}: warning: {message}", file=sys.stderr)
+
+
+def _run_showing_warnings(args: argparse.Namespace) -> int:
+    """Run the command; the package's warnings (:class:`~torchhand.errors.TorchhandWarning`: clamped input, a hand
+    outside an image, a file without a hand) become one line each on stderr, other warnings show as usual."""
+    import warnings
+
+    from torchhand.errors import TorchhandWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", TorchhandWarning)
+        show = warnings.showwarning
+
+        def one_line(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, TorchhandWarning):
+                _warn(args, str(message))
+            else:
+                show(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = one_line
+        return args._run(args)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,11 +12,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
 from torchhand.bench.timing import machine_info, print_table
+from torchhand.errors import check_device, check_output
 from torchhand.estimate import ECMConfig, track
 from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME, mean_keypoint_error, summarize
 from torchhand.hand import motions
@@ -42,12 +42,17 @@ class DemoConfig:
 
 
 def run_demo(config: DemoConfig) -> dict:
-    """Run the demo; returns the results dict also written to ``<out>/results.json``."""
+    """Run the demo; returns the results dict also written to ``<out>/results.json``.
+
+    The device and the output folder are checked before any work (:class:`~torchhand.errors.DeviceError`,
+    :class:`~torchhand.errors.OutputError`); the folder is created only then.
+    """
     from torchhand import viz
 
+    dev = check_device(config.device)
+    check_output(config.out, folder=True, what="--out")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    dev = torch.device(config.device)
     model = HandModel().to(dev)
     gt = motions.wave(model, 50)[: config.frames]
     steps = tqdm(total=2 + 2 * len(config.methods), desc="demo", unit="step")

@@ -12,7 +12,10 @@ the package call the public kernels with ``check=False`` instead, so they never 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
 
 import torch
 
@@ -25,6 +28,10 @@ __all__ = [
     "ModelError",
     "FileFormatError",
     "ObservationError",
+    "OutputError",
+    "TorchhandWarning",
+    "check_device",
+    "check_output",
     "check_tensor",
     "check_shape",
     "check_finite",
@@ -91,6 +98,86 @@ class FileFormatError(TorchhandError):
 
 class ObservationError(TorchhandError):
     """Observations cannot be used: an empty hull, a camera that sees nothing of the grid, and the like."""
+
+
+class OutputError(TorchhandError):
+    """An output path cannot be written: it is an input, its folder cannot be created, or it is not writable."""
+
+
+class TorchhandWarning(UserWarning):
+    """Input the package accepts but changes or finds doubtful (clamped joint angles, a hand outside an image,
+    a file that records no hand): the message says what and how often."""
+
+
+def check_device(device: str | torch.device) -> torch.device:
+    """``device`` as a ``torch.device``; a :class:`DeviceError` unless it is a CPU or a CUDA device torch sees.
+
+    Reads no tensor, so every command runs it before any work (``torchhand ... --device cuda`` without CUDA).
+    """
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise DeviceError(f"device: expected 'cpu' or 'cuda', got {device!r}") from e
+    if dev.type not in ("cpu", "cuda"):
+        raise DeviceError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError(f"device: {str(device)!r} asked for, but torch sees no CUDA device")
+        count = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= count:
+            raise DeviceError(f"device: {str(device)!r} asked for, but torch sees {count} CUDA device(s)")
+    return dev
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Whether two paths name one file (after links; hard links too when both exist)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_output(
+    path: str | os.PathLike, inputs: Iterable[str | os.PathLike | None] = (), folder: bool = False, what: str = "output"
+) -> Path:
+    """Check, before any work, that ``path`` can be written; creates nothing.
+
+    ``path`` is a file to write (``folder=False``: an existing file may be replaced, a folder may not) or a folder
+    to write into (``folder=True``: an existing folder, or a missing one that can be created). It must not be one
+    of ``inputs`` (the same file or folder after links, ``None`` entries ignored), and its nearest existing folder
+    must be a folder this process can write in (tried with an anonymous temporary file, so that read-only file
+    systems and root-owned folders count as what they are).
+
+    Raises:
+        OutputError: naming ``path`` as the user gave it and what is wrong.
+    """
+    where = os.fspath(path)
+    for item in inputs:
+        if item is not None and _same_file(where, os.fspath(item)):
+            kind = "folder" if os.path.isdir(item) else "file"
+            raise OutputError(f"{what} {where}: is the input {kind} {os.fspath(item)}; choose another {what} path")
+    p = Path(os.path.abspath(where))
+    if folder and p.exists() and not p.is_dir():
+        raise OutputError(f"{what} {where}: exists and is not a folder")
+    if not folder and p.is_dir():
+        raise OutputError(f"{what} {where}: is a folder, expected a file name")
+    start = p if folder else p.parent
+    existing = next((a for a in (start, *start.parents) if a.exists()), None)
+
+    def shown(a: Path) -> str:  # as the user wrote the path: relative when it was
+        return os.fspath(a) if os.path.isabs(where) else os.path.relpath(a)
+
+    if existing is None or not existing.is_dir():
+        blocker = shown(existing or start)
+        raise OutputError(f"{what} {where}: cannot create the folder {shown(start)}: {blocker} is not a folder")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as e:
+        raise OutputError(f"{what} {where}: cannot write in the folder {shown(existing)} ({e.strerror or e})") from None
+    return Path(where)
 
 
 def check_shape(

@@ -8,27 +8,45 @@
   ``mask (S, T, N)`` and the frame-0 start (``init_pose (S, 27)`` or ``init_keypoints (S, 21, 3)``);
 - :func:`carve_sequence` is the carving (:func:`torchhand.observe.simulate.visual_hull` of the file's
   silhouettes and cameras), :func:`with_carved_voxels` the sequence with those voxels in place of its own;
-- :func:`simulate_sequence` builds a whole sequence file's content from simulated observations.
+- :func:`simulate_sequence` builds a whole sequence file's content from simulated observations;
+- :class:`HandSpec` is a hand as files store it (a :class:`~torchhand.hand.shape.HandShape` and a side, or a
+  URDF text), and :func:`hand_for_file` decides which hand tracks a file: the one it records, unless the caller
+  overrides it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
-from dataclasses import dataclass
-from typing import Literal
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
 
 import torch
 
 from torchhand.data.sequence import SequenceData, read_sequence
-from torchhand.errors import ObservationError, TorchhandError
+from torchhand.errors import (
+    FileFormatError,
+    ModelError,
+    ObservationError,
+    ShapeError,
+    TorchhandError,
+    TorchhandWarning,
+)
 from torchhand.hand.model import HandModel
+from torchhand.hand.shape import HandShape
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.simulate import SimulationConfig, simulate_observations, visual_hull
+from torchhand.observe.simulate import SimulationConfig, check_voxel_size, simulate_observations, visual_hull
 from torchhand.observe.voxels import pad_stack
 
 __all__ = [
     "UnusableSequenceError",
+    "HandMismatchError",
+    "HandSpec",
+    "hand_for_file",
     "TrackInput",
     "load_for_tracking",
     "stack_inputs",
@@ -54,6 +72,174 @@ class UnusableSequenceError(TorchhandError):
         self.reason = reason
 
 
+class HandMismatchError(ModelError):
+    """A hand asked for (``--hand``, ``--side``) that contradicts the hand a file records."""
+
+
+_ROBOT = re.compile(r'<robot\s+name="([^"]*)"')
+
+
+@dataclass(frozen=True)
+class HandSpec:
+    """A hand as files record it: a :class:`~torchhand.hand.shape.HandShape` and a side, or a URDF's text.
+
+    ``HandSpec()`` is the default right hand. Two specs are the same hand when their URDFs agree apart from the
+    robot's name (:meth:`same_hand`): the dimensions decide, never the name.
+
+    Attributes:
+        shape: the dimensions (None for a hand given as a URDF). side: ``"right"`` or ``"left"`` (for a URDF:
+        what its robot name says, as :class:`~torchhand.hand.model.HandModel` reads it). urdf_text: the URDF
+        (None for a shape).
+    """
+
+    shape: HandShape | None = None
+    side: str = "right"
+    urdf_text: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.side not in ("right", "left"):
+            raise ModelError(f"side: expected 'right' or 'left', got {self.side!r}")
+        if self.shape is not None and self.urdf_text is not None:
+            raise ModelError("HandSpec: expected a shape or a URDF text, got both")
+        if self.shape is None and self.urdf_text is None:
+            object.__setattr__(self, "shape", HandShape())
+
+    @classmethod
+    def from_urdf(cls, text: str) -> HandSpec:
+        """The hand of a URDF text (checked by building its model; :class:`ModelError` when unusable)."""
+        return cls(None, HandModel(text).side, text)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike | None, side: str = "right") -> HandSpec:
+        """A hand file as :meth:`HandModel.load <torchhand.hand.model.HandModel.load>` reads it: ``None`` is the
+        default hand, a ``.json`` a shape (of side ``side``), anything else a URDF (whose side is its own)."""
+        if path is None:
+            return cls(HandShape(), side)
+        if os.fspath(path).endswith(".json"):
+            return cls(HandShape.load(path), side)
+        try:
+            text = Path(path).read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ModelError(f"URDF file {os.fspath(path)!r} cannot be read: {e}") from e
+        return cls.from_urdf(text)
+
+    @classmethod
+    def of_model(cls, model: HandModel) -> HandSpec:
+        """The spec of a built model: the default shape when it is the default hand, else its URDF."""
+        default = cls(HandShape(), model.side)
+        return default if default.same_urdf(model.urdf) else cls(None, model.side, model.urdf)
+
+    @property
+    def urdf(self) -> str:
+        """The URDF text of the hand (generated from the shape for a shape)."""
+        return self.shape.to_urdf(self.side) if self.shape is not None else self.urdf_text
+
+    @property
+    def name(self) -> str:
+        """The robot name of the URDF, e.g. ``"torchhand_right_default_x0.85"``."""
+        found = _ROBOT.search(self.urdf)
+        return found.group(1) if found else "unnamed"
+
+    def same_urdf(self, urdf: str) -> bool:
+        """Whether ``urdf`` is this hand's URDF apart from the robot's name."""
+        return _ROBOT.sub("<robot", urdf) == _ROBOT.sub("<robot", self.urdf)
+
+    def same_hand(self, other: HandSpec) -> bool:
+        """Whether ``other`` is the same hand: the same dimensions and side (names aside)."""
+        return self.same_urdf(other.urdf)
+
+    def with_side(self, side: str) -> HandSpec:
+        """The same shape on ``side``; a URDF keeps its own side."""
+        return dataclasses.replace(self, side=side) if self.shape is not None else self
+
+    def model(self, dtype: torch.dtype = torch.float32) -> HandModel:
+        """The :class:`~torchhand.hand.model.HandModel` of this hand (CPU)."""
+        return HandModel(self.urdf, side=self.side, dtype=dtype)
+
+    def describe(self) -> str:
+        """``'NAME' (SIDE)`` for messages."""
+        return f"{self.name!r} ({self.side})"
+
+    def attrs(self) -> dict[str, str]:
+        """The root attributes that record this hand in a sequence or result file: ``hand`` (the name), ``side``,
+        and ``hand_shape`` (the shape as JSON, :meth:`HandShape.to_dict`) or ``hand_urdf`` (the URDF text)."""
+        out = {"hand": self.name, "side": self.side}
+        if self.shape is not None:
+            out["hand_shape"] = json.dumps(self.shape.to_dict())
+        else:
+            out["hand_urdf"] = self.urdf_text
+        return out
+
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any], where: str) -> HandSpec | None:
+        """The hand a file's root attributes record (:meth:`attrs`); None when they record none (files of other
+        writers, and of torchhand before it stored the hand). An unusable record raises :class:`FileFormatError`
+        naming the file."""
+        shape_text, urdf = attrs.get("hand_shape"), attrs.get("hand_urdf")
+        if shape_text is None and urdf is None:
+            return None
+        try:
+            if shape_text is not None:
+                if not isinstance(shape_text, str):
+                    raise ModelError(f"expected a JSON string, got {type(shape_text).__name__}")
+                return cls(HandShape.from_dict(json.loads(shape_text)), attrs.get("side", "right"))
+            if not isinstance(urdf, str):
+                raise ModelError(f"expected a URDF string, got {type(urdf).__name__}")
+            return cls.from_urdf(urdf)
+        except (ModelError, ShapeError, json.JSONDecodeError) as e:
+            what = "hand_shape" if shape_text is not None else "hand_urdf"
+            raise FileFormatError(f"{where}: root attribute {what!r} is not a usable hand ({e})") from None
+
+
+def hand_for_file(
+    attrs: dict[str, Any],
+    where: str,
+    hand: HandSpec | None = None,
+    side: str | None = None,
+    override: bool = False,
+) -> tuple[HandSpec, str | None]:
+    """The hand to track a file with, and a notice when the file records none; used by ``track`` and ``eval``.
+
+    Args:
+        attrs: the file's root attributes (``SequenceData.meta``). where: the file, for messages.
+        hand: the hand the caller asks for (``--hand``), or None. side: the side asked for (``--side``), or None.
+        override: use ``hand``/``side`` even where they contradict the file.
+
+    The file's hand (:meth:`HandSpec.from_attrs`) is used by default; a ``hand`` or ``side`` that contradicts it
+    raises :class:`HandMismatchError` unless ``override`` (then ``hand`` replaces the file's dimensions and
+    ``side`` its side). A file that records no hand is tracked with ``hand`` (default: the default hand) on
+    ``side`` (default: the side the file records, else right), and a notice says so when no ``hand`` was given.
+    """
+    if side is not None and side not in ("right", "left"):
+        raise ModelError(f"side: expected 'right' or 'left', got {side!r}")
+    stored = HandSpec.from_attrs(attrs, where)
+    recorded = attrs.get("side") if attrs.get("side") in ("right", "left") else None
+    if stored is None:
+        if side is not None and recorded is not None and side != recorded and not override:
+            raise HandMismatchError(
+                f"{where}: the file records a {recorded} hand, the side asked for is {side} "
+                "(--override-hand to use it anyway)"
+            )
+        chosen_side = side or recorded or "right"
+        if hand is not None:
+            return hand.with_side(chosen_side), None
+        notice = f"{where} records no hand: tracking it with the default {chosen_side} hand"
+        return HandSpec(HandShape(), chosen_side), notice
+    if override:
+        return (hand if hand is not None else stored).with_side(side or stored.side), None
+    if side is not None and side != stored.side:
+        raise HandMismatchError(
+            f"{where}: the file's hand is {stored.describe()}, the side asked for is {side} "
+            "(--override-hand to use it anyway)"
+        )
+    if hand is not None and not hand.with_side(stored.side).same_hand(stored):
+        raise HandMismatchError(
+            f"{where}: the file's hand is {stored.describe()}, the hand asked for is "
+            f"{hand.with_side(stored.side).describe()}, of other dimensions (--override-hand to use it anyway)"
+        )
+    return stored, None
+
+
 @dataclass
 class TrackInput:
     """One sequence file ready to track.
@@ -61,6 +247,7 @@ class TrackInput:
     Attributes:
         path: the file. sequence: its content (CPU tensors). points: ``(T, N, 3)`` voxel centres and
         mask: ``(T, N)`` bool, the file's or, when ``carved``, carved from its silhouettes (CPU, float32).
+        hand: the hand to track it with (:func:`hand_for_file`).
     """
 
     path: str
@@ -68,6 +255,7 @@ class TrackInput:
     points: torch.Tensor
     mask: torch.Tensor
     carved: bool
+    hand: HandSpec = field(default_factory=HandSpec)
 
     @property
     def num_frames(self) -> int:
@@ -84,6 +272,7 @@ def carve_sequence(
     Raises:
         ObservationError: the sequence has no silhouettes or no cameras, or carving finds nothing.
     """
+    check_voxel_size(voxel_size)
     cameras = seq.cameras
     if seq.silhouettes is None or cameras is None:
         raise ObservationError("the sequence has no silhouettes to carve")
@@ -95,9 +284,18 @@ def carve_sequence(
 def with_carved_voxels(
     seq: SequenceData, voxel_size: float = 0.003, min_cameras: int | None = None, dilate: int = 1, device="cpu"
 ) -> SequenceData:
-    """``seq`` with the voxels :func:`carve_sequence` gives in place of its own (and no ``labels``)."""
+    """``seq`` with the voxels :func:`carve_sequence` gives in place of its own, its metadata saying so
+    (``meta["voxels"] = "hull"``; the voxel size is that of ``/points``) and everything else kept.
+
+    The ``labels`` belong to the old voxels: they are kept only when the carving gives exactly the old voxels
+    (the same points and mask), else dropped (a hull's voxels carry no segment).
+    """
     points, mask = carve_sequence(seq, voxel_size, min_cameras, dilate, device)
-    return dataclasses.replace(seq, points=points, mask=mask, voxel_size=voxel_size, labels=None)
+    same = seq.points is not None and seq.points.shape == points.shape and torch.equal(seq.points, points)
+    same = same and seq.mask is not None and torch.equal(seq.mask.bool(), mask.bool())
+    meta = {**seq.meta, "voxels": "hull"}
+    labels = seq.labels if same else None
+    return dataclasses.replace(seq, points=points, mask=mask, voxel_size=voxel_size, labels=labels, meta=meta)
 
 
 def load_for_tracking(
@@ -106,35 +304,53 @@ def load_for_tracking(
     voxel_size: float = 0.003,
     device="cpu",
     for_metrics: bool = False,
+    hand: HandSpec | None = None,
+    side: str | None = None,
+    override_hand: bool = False,
 ) -> TrackInput:
     """Read a sequence file and make it ready to track; carves it (on ``device``) when it has no ``/points``.
 
     Args:
         init: what frame 0 starts from: the true ``"pose"`` or the true ``"keypoints"`` (fitted).
         voxel_size: of the carving (m). for_metrics: the file must also hold ``/keypoints``, to score against.
+        hand, side, override_hand: the hand asked for, see :func:`hand_for_file` (its notice for a file that
+            records no hand is a :class:`~torchhand.errors.TorchhandWarning`).
 
     Raises:
-        FileNotFoundError, FileFormatError: the file is missing or not a valid sequence file.
+        FileNotFoundError, FileFormatError: the file is missing or not a valid sequence file, or its
+            ``param_names`` are not the hand model's (:attr:`HandModel.param_names`), or its stored hand is unusable.
+        HandMismatchError: ``hand`` or ``side`` contradicts the file's hand (without ``override_hand``).
         UnusableSequenceError: the file lacks the ground truth asked for, or voxels and silhouettes to carve, or
             its carving fails.
     """
     where = os.fspath(path)
     seq = read_sequence(path)
+    if seq.param_names is not None and list(seq.param_names) != list(HandModel.param_names):
+        i = next((i for i, (a, b) in enumerate(zip(seq.param_names, HandModel.param_names)) if a != b), 0)
+        raise FileFormatError(
+            f"{where}: root attribute 'param_names' is not the hand model's pose layout (column {i}: the file has "
+            f"{seq.param_names[i]!r}, the model {HandModel.param_names[i]!r})"
+        )
     if for_metrics and seq.keypoints is None:
         raise UnusableSequenceError(where, "no /keypoints ground truth for the metrics")
     if init == "pose" and seq.pose is None:
         raise UnusableSequenceError(where, "no /pose ground truth for init 'pose' (try init 'keypoints')")
     if init == "keypoints" and seq.keypoints is None:
         raise UnusableSequenceError(where, "no /keypoints ground truth for init 'keypoints'")
+    spec, notice = hand_for_file(seq.meta, where, hand, side, override_hand)  # before carving: a mismatch is cheap
     if seq.points is not None:
-        return TrackInput(where, seq, seq.points, seq.mask.bool(), carved=False)
-    if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
-        raise UnusableSequenceError(where, "no /points and no silhouettes to carve")
-    try:
-        points, mask = carve_sequence(seq, voxel_size, None, 1, device)
-    except TorchhandError as e:
-        raise UnusableSequenceError(where, f"carving failed: {type(e).__name__}: {e}") from e
-    return TrackInput(where, seq, points, mask.bool(), carved=True)
+        item = TrackInput(where, seq, seq.points, seq.mask.bool(), carved=False, hand=spec)
+    else:
+        if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
+            raise UnusableSequenceError(where, "no /points and no silhouettes to carve")
+        try:
+            points, mask = carve_sequence(seq, voxel_size, None, 1, device)
+        except TorchhandError as e:
+            raise UnusableSequenceError(where, f"carving failed: {type(e).__name__}: {e}") from e
+        item = TrackInput(where, seq, points, mask.bool(), carved=True, hand=spec)
+    if notice:
+        warnings.warn(notice, TorchhandWarning, stacklevel=2)
+    return item
 
 
 def stack_inputs(
@@ -163,11 +379,18 @@ def simulate_sequence(
     config: SimulationConfig | None = None,
     cameras: Cameras | None = None,
     render_silhouettes: bool = True,
+    hand: HandSpec | None = None,
 ) -> SequenceData:
     """A complete sequence (see :mod:`torchhand.data.sequence`): cameras, silhouettes, voxels, ground truth, on
     the CPU in the file's dtypes; the observations of :func:`torchhand.observe.simulate.simulate_observations`.
+
+    Its ``meta`` records the hand (:meth:`HandSpec.attrs`): ``hand``, the model's spec by default
+    (:meth:`HandSpec.of_model`; pass the spec the model was built from to store its shape), and ``voxels``.
     """
     config = config or SimulationConfig()
+    hand = hand if hand is not None else HandSpec.of_model(model)
+    if not hand.same_urdf(model.urdf):
+        raise ModelError(f"hand: {hand.describe()} is not the model's hand {model.description.name!r}")
     obs = simulate_observations(model, poses, config, cameras, render_silhouettes)
     return SequenceData(
         cameras_K=obs.cameras.K.float().cpu(),
@@ -181,5 +404,5 @@ def simulate_sequence(
         pose=poses.float().cpu(),
         keypoints=model.keypoints(poses).float().cpu(),
         param_names=list(model.param_names),
-        meta={"hand": model.description.name, "side": model.side, "voxels": config.voxels},
+        meta={**hand.attrs(), "voxels": config.voxels},
     )

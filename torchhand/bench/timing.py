@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from torchhand.atomic import atomic_write_text
-from torchhand.errors import DeviceError, TorchhandError
+from torchhand.errors import TorchhandError, check_device  # check_device: the package's one device check
 
 __all__ = [
     "TimingConfig",
@@ -79,19 +79,6 @@ class TimingConfig:
 
 #: the timing of ``--quick`` runs: one or two repeats within a fifth of a second
 QUICK_TIMING = TimingConfig(budget_s=0.2, min_repeats=1, max_repeats=2)
-
-
-def check_device(device: str | torch.device) -> torch.device:
-    """``device`` as a ``torch.device``; a :class:`~torchhand.errors.DeviceError` unless it is a usable CPU/CUDA."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as e:
-        raise DeviceError(f"device: expected 'cpu' or 'cuda', got {device!r}") from e
-    if dev.type not in ("cpu", "cuda"):
-        raise DeviceError(f"device: expected 'cpu' or 'cuda', got {device!r}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise DeviceError("device: 'cuda' asked for, but torch sees no CUDA device")
-    return dev
 
 
 def sync(device: str | torch.device | None) -> None:

@@ -11,8 +11,10 @@ Format:
   ``/keypoints (T, 21, 3)``; root attribute ``param_names`` (list of 27 strings) when ``/pose`` is present.
 - chunked one frame per chunk, gzip compression.
 
-Other root attributes (strings or numbers, for example the hand's name) are free metadata. The cameras are
-required; a voxel-only sequence may have ``C = 0`` cameras.
+Other root attributes (strings or numbers) are free metadata; torchhand's writers record the hand there
+(``hand``, ``side``, and ``hand_shape`` JSON or ``hand_urdf`` text: :class:`torchhand.pipeline.HandSpec`) and
+what the voxels are (``voxels``). The cameras are required and must make a rig (positive focal lengths, rigid
+``T_cam_world``); a voxel-only sequence may have ``C = 0`` cameras.
 
 The reader checks the file before returning anything and the writer checks the data before writing: a problem
 raises :class:`~torchhand.errors.FileFormatError` whose message names the file and what is wrong (a missing
@@ -36,8 +38,8 @@ import numpy as np
 import torch
 
 from torchhand.data import hdf5
-from torchhand.errors import FileFormatError
-from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS
+from torchhand.errors import FileFormatError, TorchhandError
+from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, NUM_SEGMENTS
 from torchhand.observe.cameras import Cameras
 
 __all__ = [
@@ -50,6 +52,8 @@ __all__ = [
     "read_sequence_frame",
     "inspect_sequence",
     "read_frame",
+    "check_rig",
+    "foreign_objects",
 ]
 
 SEQUENCE_FORMAT = "torchhand.sequence"
@@ -79,7 +83,7 @@ class SequenceData:
         points: ``(T, N, 3)`` float32 voxel centres in metres, or None.
         mask: ``(T, N)`` bool, True for real voxels; required with ``points``.
         voxel_size: voxel edge in metres; required with ``points``.
-        labels: ``(T, N)`` int64 segment index or -1 (int8 on file, so in ``[-1, 127]``), or None.
+        labels: ``(T, N)`` int64 segment index in ``[0, 15]`` or -1 (int8 on file), or None.
         pose: ``(T, 27)`` float32 ground-truth pose, or None.
         keypoints: ``(T, 21, 3)`` float32 ground-truth keypoints in metres, or None.
         param_names: the 27 pose parameter names; required with ``pose``.
@@ -134,6 +138,7 @@ def _normalize(where: str, seq: SequenceData) -> tuple[dict[str, np.ndarray], di
         raise FileFormatError(f"{where}: image_size: expected positive (H, W), got {image_size.tolist()}")
     data["cameras/image_size"] = image_size.astype(np.int64)
     sz["H"], sz["W"] = (int(v) for v in image_size)
+    check_rig(where, data["cameras/K"], data["cameras/T_cam_world"], image_size)
     if seq.points is None and seq.silhouettes is None:
         raise FileFormatError(f"{where}: a sequence needs points or silhouettes, got neither")
     if seq.silhouettes is not None:
@@ -158,9 +163,9 @@ def _normalize(where: str, seq: SequenceData) -> tuple[dict[str, np.ndarray], di
                 raise FileFormatError(f"{where}: {name} given without points")
     if seq.labels is not None:
         lab = hdf5.check_array(where, "labels", seq.labels, ("T", "N"), "int", sz)
-        if lab.size and (lab.min() < -1 or lab.max() > 127):
+        if lab.size and (lab.min() < -1 or lab.max() >= NUM_SEGMENTS):
             raise FileFormatError(
-                f"{where}: labels: expected values in [-1, 127] (int8 on file), got [{lab.min()}, {lab.max()}]"
+                f"{where}: labels: expected segment indices in [-1, {NUM_SEGMENTS - 1}], got [{lab.min()}, {lab.max()}]"
             )
         data["labels"] = lab.astype(np.int8)
     if seq.pose is not None:
@@ -184,6 +189,22 @@ def _normalize(where: str, seq: SequenceData) -> tuple[dict[str, np.ndarray], di
         data[k] = data[k].astype(np.float32)
     attrs.update(hdf5.check_attrs(where, dict(seq.meta), _RESERVED))
     return data, attrs
+
+
+def check_rig(where: str, K: Any, T_cam_world: Any, image_size: Any) -> None:
+    """A file's cameras ``K (C, 3, 3)``, ``T_cam_world (C, 4, 4)`` and ``image_size (H, W)`` as a rig: positive
+    focal lengths, rigid transforms (:class:`~torchhand.observe.cameras.Cameras`' checks); ``C = 0`` passes.
+
+    Raises:
+        FileFormatError: naming the file and the cameras that are wrong.
+    """
+    K, T = torch.as_tensor(np.asarray(K)), torch.as_tensor(np.asarray(T_cam_world))
+    if K.shape[0] == 0:
+        return
+    try:
+        Cameras(K, T, tuple(int(v) for v in np.asarray(image_size).tolist()))
+    except TorchhandError as e:
+        raise FileFormatError(f"{where}: /cameras: {e}") from None
 
 
 def write_sequence(path: str | os.PathLike, seq: SequenceData) -> None:
@@ -336,6 +357,7 @@ def read_sequence(path: str | os.PathLike, frames: Any = None) -> SequenceData:
             arr = f["cameras"][k][()]
             hdf5.check_values(where, f"cameras/{k}", arr)
             out[k] = _to_torch(k, arr)
+        check_rig(where, out["K"], out["T_cam_world"], out["image_size"])
         for name in contents.present:
             arr = _read_selected(f[name], sel, reorder)
             hdf5.check_values(where, name, arr)
@@ -354,6 +376,18 @@ def read_sequence(path: str | os.PathLike, frames: Any = None) -> SequenceData:
         param_names=contents.param_names,
         meta=contents.meta,
     )
+
+
+def foreign_objects(path: str | os.PathLike) -> list[str]:
+    """The groups and datasets of a sequence file that the format does not define (``"/extra"``, ...), which a
+    rewrite through :class:`SequenceData` would not keep; ``[]`` for a file of this package's writer."""
+    known = {"cameras", *PER_FRAME}
+    with hdf5.open_file(path) as f:
+        out = [f"/{k}" for k in f if k not in known]
+        cams = f.get("cameras")
+        if isinstance(cams, h5py.Group):
+            out += [f"/cameras/{k}" for k in cams if k not in ("K", "T_cam_world", "image_size")]
+    return out
 
 
 def read_frame(where: str, f: h5py.File, contents: SequenceContents, t: int) -> dict[str, torch.Tensor]:

@@ -149,10 +149,13 @@ class HandShape:
         """Wrist keypoint to the middle fingertip at the zero pose."""
         return self.bases[2][1] - self.wrist[1] + sum(self.lengths[2])
 
-    def scaled(self, s: float) -> HandShape:
-        """The same hand uniformly scaled by ``s``."""
+    def scaled(self, s: float, name: str | None = None) -> HandShape:
+        """The same hand uniformly scaled by ``s``, named ``name`` (default ``"<name>_x<s>"``, e.g.
+        ``"default_x0.85"``: a scaled hand never keeps the name of the one it came from)."""
         if not (math.isfinite(s) and s > 0):
             raise ModelError(f"HandShape.scaled: expected a positive scale, got {s}")
+        if name is None:
+            name = f"{self.name}_x{s:g}"
 
         def mul(t):
             return tuple(tuple(s * x for x in row) for row in t)
@@ -164,7 +167,13 @@ class HandShape:
             bases=mul(self.bases),
             wrist=tuple(s * x for x in self.wrist),
             palm_radius=s * self.palm_radius,
+            name=name,
         )
+
+    def same_shape(self, other: HandShape) -> bool:
+        """Whether ``other`` has the same dimensions (every field but the ``name``, exactly): a hand's identity is
+        its values, so a renamed hand is the same hand and a rescaled one is not."""
+        return isinstance(other, HandShape) and dataclasses.replace(other, name=self.name) == self
 
     # ------------------------------------------------------------------ JSON
     def to_dict(self) -> dict:
@@ -200,7 +209,10 @@ class HandShape:
                 d = json.load(f)
         except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ModelError(f"hand shape file {str(path)!r} cannot be read: {e}") from e
-        return cls.from_dict(d)
+        try:
+            return cls.from_dict(d)
+        except (ModelError, ShapeError) as e:
+            raise type(e)(f"hand shape file {str(path)!r}: {e}") from None
 
     # ------------------------------------------------------------------ from a skeleton
     @classmethod

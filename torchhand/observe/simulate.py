@@ -7,12 +7,14 @@ file of a simulation is built by :func:`torchhand.pipeline.simulate_sequence`.
 
 from __future__ import annotations
 
+import math
+import warnings
 from dataclasses import dataclass
 
 import torch
 from tqdm.auto import tqdm
 
-from torchhand.errors import TorchhandError
+from torchhand.errors import TorchhandError, TorchhandWarning
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
 from torchhand.observe import morphology, render, voxels
@@ -21,15 +23,46 @@ from torchhand.observe.grid import Grid
 from torchhand.observe.sfs import ProjectionCache, carve, occupancy_to_points
 
 __all__ = [
+    "MAX_VOXEL_SIZE",
+    "check_voxel_size",
     "SimulationConfig",
     "solids",
     "simulate_voxels",
     "voxel_noise",
     "render_sequence",
+    "silhouette_noise",
+    "image_coverage",
     "visual_hull",
     "Observations",
     "simulate_observations",
 ]
+
+
+#: the largest voxel edge (m) that still resolves a hand: a finger is about 0.02 m thick
+MAX_VOXEL_SIZE = 0.02
+
+
+def check_voxel_size(voxel_size: float, name: str = "voxel_size") -> float:
+    """``voxel_size`` as a float; :class:`~torchhand.errors.TorchhandError` unless in ``(0, MAX_VOXEL_SIZE]``
+    (a larger voxel makes a hand of a handful of voxels)."""
+    ok = isinstance(voxel_size, int | float) and not isinstance(voxel_size, bool)
+    if not ok or not 0 < voxel_size <= MAX_VOXEL_SIZE:
+        raise TorchhandError(
+            f"{name}: expected a voxel edge in (0, {MAX_VOXEL_SIZE}] m (a finger is about 0.02 m thick), "
+            f"got {voxel_size!r}"
+        )
+    return float(voxel_size)
+
+
+def _check_range(config, name: str, lo: float, hi: float | None, integer: bool = False, optional: bool = False):
+    value = getattr(config, name)
+    if value is None and optional:
+        return
+    kind = int if integer else (int, float)
+    ok = isinstance(value, kind) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or value < lo or (hi is not None and value > hi):
+        want = f"an integer >= {lo}" if integer else (f"a number in [{lo}, {hi}]" if hi is not None else f">= {lo}")
+        raise TorchhandError(f"{name}: expected {want}, got {value!r}")
 
 
 @dataclass
@@ -69,8 +102,19 @@ class SimulationConfig:
     def __post_init__(self):
         if self.voxels not in ("cylinders", "hull", "none"):
             raise TorchhandError(f"voxels: expected 'cylinders', 'hull' or 'none', got {self.voxels!r}")
-        if not self.voxel_size > 0:
-            raise TorchhandError(f"voxel_size: expected > 0, got {self.voxel_size}")
+        check_voxel_size(self.voxel_size)
+        for name in ("cameras", "resolution"):
+            _check_range(self, name, 1, None, integer=True)
+        if not (isinstance(self.distance, int | float) and math.isfinite(self.distance) and self.distance > 0):
+            raise TorchhandError(f"distance: expected a positive number of metres, got {self.distance!r}")
+        _check_range(self, "jitter", 0, None)
+        for name in ("outliers", "drop", "flip"):
+            _check_range(self, name, 0, 1)
+        for name in ("erode", "dilate", "hull_dilate"):
+            _check_range(self, name, 0, None, integer=True)
+        _check_range(self, "missing_camera", 0, None, integer=True, optional=True)
+        _check_range(self, "min_cameras", 1, None, integer=True, optional=True)
+        _check_range(self, "seed", 0, None, integer=True)
 
 
 #: forearm blob: length and radius (m), attached at the wrist keypoint along the palm's -y axis
@@ -121,14 +165,23 @@ def render_sequence(
 ) -> torch.Tensor:
     """Binary silhouettes ``(T, C, H, W)`` bool of ``poses (T, 27)`` seen by ``cameras``, with silhouette noise."""
     config = config or SimulationConfig()
-    g = torch.Generator(device=poses.device).manual_seed(config.seed + 1)
-    start, end, radius, _ = solids(model, poses, config.wrist)
+    return silhouette_noise(_render_clean(model, poses, cameras, config.wrist, chunk), config)
+
+
+def _render_clean(model: HandModel, poses: torch.Tensor, cameras: Cameras, wrist: bool, chunk: int) -> torch.Tensor:
+    start, end, radius, _ = solids(model, poses, wrist)
     check_visibility(cameras, (start.reshape(-1, 3).amin(0), start.reshape(-1, 3).amax(0)))
     cams = cameras.to(device=poses.device, dtype=poses.dtype)
     out = []
     for i in range(0, poses.shape[0], chunk):
         out.append(render.render_silhouettes(start[i : i + chunk], end[i : i + chunk], radius, cams))
-    sil = torch.cat(out)
+    return torch.cat(out)
+
+
+def silhouette_noise(sil: torch.Tensor, config: SimulationConfig) -> torch.Tensor:
+    """The configured silhouette noise on bool silhouettes ``(T, C, H, W)``: erosion, dilation, flipped pixels
+    (seeded by ``config.seed + 1``), a blank ``missing_camera``."""
+    g = torch.Generator(device=sil.device).manual_seed(config.seed + 1)
     if config.erode:
         sil = morphology.erode(sil, config.erode)
     if config.dilate:
@@ -138,6 +191,42 @@ def render_sequence(
     if config.missing_camera is not None:
         sil = render.drop_camera(sil, config.missing_camera)
     return sil
+
+
+def image_coverage(silhouettes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where a hand's silhouettes ``(T, C, H, W)`` lie in the images: ``seen (T, C)`` bool, some pixel on, and
+    ``cut (T, C)`` bool, a pixel on at the image border (the hand goes on outside the image)."""
+    sil = silhouettes.bool()
+    seen = sil.flatten(-2).any(-1)
+    border = sil[..., 0, :].any(-1) | sil[..., -1, :].any(-1) | sil[..., :, 0].any(-1) | sil[..., :, -1].any(-1)
+    return seen, border
+
+
+def _warn_coverage(clean: torch.Tensor, config: SimulationConfig) -> None:
+    """Warn (:class:`~torchhand.errors.TorchhandWarning`, with counts) about frames whose hand leaves a camera's
+    image, and frames seen by fewer cameras than the hull needs (``min_cameras``, all cameras for a hull)."""
+    seen, cut = image_coverage(clean)
+    T, C = seen.shape
+    outside = cut | ~seen
+    frames = int(outside.any(1).sum())
+    if frames:
+        cams = sorted(set(torch.nonzero(outside)[:, 1].tolist()))
+        warnings.warn(
+            f"{frames} of {T} frames: the hand is not wholly inside the image of camera(s) {cams} "
+            f"({int(outside.sum())} frame-camera pairs)",
+            TorchhandWarning,
+            stacklevel=3,
+        )
+    need = config.min_cameras if config.min_cameras is not None else (C if config.voxels == "hull" else None)
+    if need is not None:
+        few = seen.sum(1) < need
+        if bool(few.any()):
+            warnings.warn(
+                f"{int(few.sum())} of {T} frames are seen by fewer than {need} of the {C} cameras "
+                f"(min cameras {need}): their hull is empty or partial",
+                TorchhandWarning,
+                stacklevel=3,
+            )
 
 
 def visual_hull(
@@ -207,9 +296,19 @@ def simulate_observations(
     if cameras is None:
         centre = poses[:, PALM_T].mean(0).detach().cpu().double()
         cameras = default_rig(config.cameras, config.distance, config.resolution, center=centre)
+    if config.min_cameras is not None and config.min_cameras > cameras.num_cameras:
+        raise TorchhandError(
+            f"min_cameras: expected at most the rig's {cameras.num_cameras} cameras, got {config.min_cameras}"
+        )
+    if config.missing_camera is not None and config.missing_camera >= cameras.num_cameras:
+        raise TorchhandError(
+            f"missing_camera: expected a camera index in [0, {cameras.num_cameras}), got {config.missing_camera}"
+        )
     sil = None
     if render_silhouettes or config.voxels == "hull":
-        sil = render_sequence(model, poses, cameras.to(device=poses.device), config)
+        clean = _render_clean(model, poses, cameras.to(device=poses.device), config.wrist, 8)
+        _warn_coverage(clean, config)
+        sil = silhouette_noise(clean, config)
     points = mask = labels = None
     if config.voxels == "cylinders":
         points, mask, labels = simulate_voxels(model, poses, config)
