@@ -31,6 +31,7 @@ import torch
 
 from torchhand.atomic import atomic_path
 from torchhand.errors import FileFormatError, check_shape
+from torchhand.layout import NUM_SEGMENTS
 
 __all__ = [
     "FORMAT_VERSION",
@@ -199,12 +200,15 @@ def check_stored(where: str, ds: h5py.Dataset, spec: tuple, dtype: np.dtype | st
 
 
 def check_values(where: str, name: str, arr: np.ndarray) -> None:
-    """Values read from ``/name``: silhouettes in {0, 1}, labels >= -1, floats finite."""
+    """Values read from ``/name``: silhouettes in {0, 1}, labels a segment index or -1, floats finite."""
     if name == "silhouettes" and arr.size and int(arr.max()) > 1:
         bad = np.unique(arr[arr > 1])[:5].tolist()
         raise FileFormatError(f"{where}: /{name}: expected values in {{0, 1}}, got also {bad}")
-    if name == "labels" and arr.size and int(arr.min()) < -1:
-        raise FileFormatError(f"{where}: /labels: expected segment indices >= -1, got {int(arr.min())}")
+    if name == "labels" and arr.size and (int(arr.min()) < -1 or int(arr.max()) >= NUM_SEGMENTS):
+        raise FileFormatError(
+            f"{where}: /labels: expected segment indices in [-1, {NUM_SEGMENTS - 1}], "
+            f"got [{int(arr.min())}, {int(arr.max())}]"
+        )
     if arr.dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
         n_nan = int(np.isnan(arr).sum())
         n_inf = int(np.isinf(arr).sum())
