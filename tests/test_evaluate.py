@@ -3,17 +3,22 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import matplotlib.image
 import pytest
 import torch
 
 from torchhand.cli import main
-from torchhand.data.sequence import write_sequence
-from torchhand.eval.evaluate import EvalConfig, evaluate
+from torchhand.data.result import read_result
+from torchhand.data.sequence import read_sequence, write_sequence
+from torchhand.eval import evaluate as evaluate_module
+from torchhand.eval.evaluate import EvalConfig, evaluate, input_identity, result_settings
+from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand import motions
 from torchhand.observe.simulate import SimulationConfig
 from torchhand.pipeline import simulate_sequence
@@ -114,9 +119,11 @@ def test_results_independent_of_batching(single, data, tmp_path, one_thread):
     by_path = {Path(s["path"]).name: s for s in _strip_timing(rep["sequences"])}
     for s in _strip_timing(r["sequences"]):
         o = dict(by_path[Path(s["path"]).name])
-        for k in ("index", "name", "path"):
+        for k in ("index", "name", "path", "result"):
             o[k] = s[k]
-        assert_close_tree(s, o, rel=1e-9)
+        # float64 tracking agrees to ~1e-12; the report scores the float32 values the result files hold, whose
+        # rounding can differ by one unit in the last place
+        assert_close_tree(s, o, rel=1e-6)
     assert rep["plots"] is None and not (tmp_path / "plots").exists()
 
 
@@ -188,4 +195,136 @@ def test_cli_options_are_recorded(data, tmp_path, one_thread, capsys):
         "float32",
     )
     assert r["sequences"][0]["metrics"]["mean_mm"] < 10.0 and r["plots"] is None
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["per_sequence.csv", "report.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["per_sequence.csv", "report.json", "results"]
+
+
+def comparable(report: dict) -> dict:
+    """A report without what differs between runs of the same evaluation: timings, the machine, the file hashes
+    (the CSV holds a timing column) and the resume switch."""
+    out = {k: v for k, v in report.items() if k not in ("timing", "machine", "files")}
+    out["settings"] = {k: v for k, v in report["settings"].items() if k != "resume"}
+    out["sequences"] = _strip_timing(report["sequences"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def without_voxels(tmp_path_factory, model32):
+    d = tmp_path_factory.mktemp("no_voxels")
+    poses = motions.random_motion(model32, 5, seed=3)
+    write_sequence(d / "a_none.h5", simulate_sequence(model32, poses, dataclasses.replace(SIM, drop=1.0)))
+    seq = simulate_sequence(model32, poses, SIM)
+    mask = seq.mask.clone()
+    mask[1:3] = False  # frames 1 and 2 without voxels
+    mask[4, 3:] = False  # frame 4 with three: far fewer than the hand predicts
+    write_sequence(d / "b_some.h5", dataclasses.replace(seq, mask=mask))
+    return d
+
+
+def test_item3_eval_reports_a_sequence_without_voxels_as_failed(without_voxels, tmp_path, one_thread, capsys):
+    out = tmp_path / "rep"
+    assert main(["eval", str(without_voxels), "--out", str(out), "--no-plots"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "1 failed" in lines[0] and "mean keypoint error" in lines[0]
+    assert "7 of 10 frames had no voxels" in lines[1]
+    assert any(line.startswith("failed ") and "a_none.h5: no voxels in any of its 5 frames" in line for line in lines)
+    r = json.loads((out / "report.json").read_text())
+    none, some = r["sequences"]
+    assert none["status"] == "failed" and none["metrics"]["mean_mm"] is None and none["metrics"]["auc"] is None
+    assert some["status"] == "ok" and some["metrics"]["empty_frames"] == 2 and some["metrics"]["scored_frames"] == 3
+    assert r["overall"]["failed"] == ["000_a_none"] and r["overall"]["metrics"]["scored_frames"] == 3
+    assert r["overall"]["metrics"]["mean_mm"] == pytest.approx(some["metrics"]["mean_mm"])
+    stored = read_result(out / some["result"])
+    assert stored["empty"].tolist() == [False, True, True, False, False]
+    # only sequences without voxels: the report says so, and the command fails
+    assert main(["eval", str(without_voxels / "a_none.h5"), "--out", str(tmp_path / "r2"), "--no-plots"]) == 1
+    cap = capsys.readouterr()
+    assert "no keypoint error" in cap.out and "5 of 5 frames had no voxels" in cap.out
+    assert cap.err == "torchhand eval: error: no sequence had a frame with voxels to score\n"
+    assert json.loads((tmp_path / "r2" / "report.json").read_text())["sequences"][0]["status"] == "failed"
+
+
+def test_item3_track_prints_the_frames_without_voxels(without_voxels, tmp_path, one_thread, capsys):
+    assert main(["track", str(without_voxels / "b_some.h5"), "--out", str(tmp_path / "r.h5")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1] == "2 of 5 frames had no voxels (left out of the keypoint error)"
+    res = read_result(tmp_path / "r.h5")
+    true = read_sequence(without_voxels / "b_some.h5").keypoints
+    err = (mean_keypoint_error(res["keypoints"], true) * 1e3)[~res["empty"]]
+    assert f"mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)" in lines[0]
+    assert main(["track", str(without_voxels / "a_none.h5"), "--out", str(tmp_path / "n.h5")]) == 0
+    out = capsys.readouterr().out
+    assert "no keypoint error: no frame had voxels" in out and "5 of 5 frames had no voxels" in out
+    assert read_result(tmp_path / "n.h5")["empty"].all()
+
+
+def test_item4_sparse_frames_are_counted_in_results_and_report(without_voxels, tmp_path, one_thread, capsys):
+    out = tmp_path / "rep"
+    assert main(["eval", str(without_voxels / "b_some.h5"), "--out", str(out), "--no-plots"]) == 0
+    assert "1 of 5 frames had far fewer voxels than the hand predicts" in capsys.readouterr().out
+    r = json.loads((out / "report.json").read_text())
+    s = r["sequences"][0]
+    assert s["metrics"]["sparse_frames"] == 1 and s["tracking"]["sparse_frames"] == 1
+    assert r["overall"]["metrics"]["sparse_frames"] == 1 and r["overall"]["tracking"]["sparse_frames"] == 1
+    assert read_result(out / s["result"])["sparse"].tolist() == [False, False, False, False, True]
+    assert next(csv.DictReader((out / "per_sequence.csv").open()))["sparse_frames"] == "1"
+
+
+def test_item7_results_are_stored_per_sequence_and_resume_skips_them(single, data, tmp_path, one_thread):
+    ref_out, ref = single
+    for s in ref["sequences"]:  # written as each batch finished, with the settings and the input's identity
+        stored = read_result(ref_out / s["result"])
+        a = stored["attrs"]
+        assert a["input_sha256"] == input_identity(s["path"])["sha256"] and a["source"] == s["path"]
+        assert json.loads(a["settings"]) == result_settings(EvalConfig(inputs=[str(data)]))
+        assert torch.equal(stored["keypoints"], stored["keypoints"].float()) and stored["pose"].shape[0] == s["frames"]
+    out = tmp_path / "rep"
+    shutil.copytree(ref_out / "results", out / "results")
+    cfg = EvalConfig(inputs=[str(data)], out=str(out), resume=True)
+    rep = evaluate(cfg)
+    assert rep["timing"]["resumed_sequences"] == 2 and rep["timing"]["per_process"][0]["frames"] == 0
+    assert all(s["timing"]["resumed"] for s in rep["sequences"])
+    assert comparable(rep) == comparable(ref)  # exactly: the report scores what the result files hold
+    # other settings: tracked again
+    rep = evaluate(dataclasses.replace(cfg, method="paper", plots=False))
+    assert rep["timing"]["resumed_sequences"] == 0
+    rep = evaluate(dataclasses.replace(cfg, plots=False))  # the paper results are stored now: exact ones again
+    assert rep["timing"]["resumed_sequences"] == 0
+    # a touched input keeps its result; a changed one is tracked again
+    os.utime(data / "a_wave.h5")
+    changed = tmp_path / "in"
+    shutil.copytree(data, changed)
+    with h5py.File(changed / "b_random.h5", "a") as f:
+        f.attrs["note"] = "edited"
+    shutil.copytree(out / "results", tmp_path / "rep2" / "results")
+    rep = evaluate(dataclasses.replace(cfg, inputs=[str(changed)], out=str(tmp_path / "rep2"), plots=False))
+    assert [s["timing"]["resumed"] for s in rep["sequences"]] == [True, False]
+
+
+def test_item7_resume_after_a_crash_mid_evaluation_reproduces_the_report(single, data, tmp_path, one_thread,
+                                                                         monkeypatch):  # fmt: skip
+    _, ref = single
+    out = tmp_path / "rep"
+    calls = []
+    real = evaluate_module._track_batch
+
+    def crash_on_second_batch(*args, **kwargs):
+        if calls:
+            raise RuntimeError("killed")
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_module, "_track_batch", crash_on_second_batch)
+    with pytest.raises(RuntimeError, match="killed"):
+        evaluate(EvalConfig(inputs=[str(data)], out=str(out), batch_size=1))
+    assert (
+        sorted(p.name for p in (out / "results").iterdir()) == ["000_a_wave.h5"] and not (out / "report.json").exists()
+    )
+    monkeypatch.setattr(evaluate_module, "_track_batch", real)
+    rep = evaluate(EvalConfig(inputs=[str(data)], out=str(out), batch_size=1, resume=True))
+    assert [s["timing"]["resumed"] for s in rep["sequences"]] == [True, False]
+    got = comparable(rep)
+    assert got["settings"].pop("batch_size") == 1  # the reference tracked both in one batch
+    want = comparable(ref)
+    want["settings"].pop("batch_size")
+    assert_close_tree(want, got, rel=1e-6)
+    assert json.loads((out / "report.json").read_text()) == rep

@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 import torch
 
-from torchhand.atomic import atomic_path
+from torchhand.atomic import atomic_path, check_interrupt
 from torchhand.errors import FileFormatError, check_shape
 from torchhand.layout import NUM_SEGMENTS
 
@@ -114,18 +114,26 @@ def attr_value(v: Any) -> Any:
 
 
 def create_dataset(group: h5py.Group, name: str, data: np.ndarray, per_frame: bool) -> h5py.Dataset:
-    """Write one dataset: one frame per chunk, gzip, when it is per-frame and non-empty; plain otherwise."""
+    """Write one dataset: one frame per chunk, gzip, when it is per-frame and non-empty; plain otherwise.
+
+    A Ctrl-C or SIGTERM that came while writing it aborts the file's write here
+    (:func:`torchhand.atomic.check_interrupt`).
+    """
     if per_frame and data.ndim >= 1 and all(s > 0 for s in data.shape):
-        return group.create_dataset(
+        ds = group.create_dataset(
             name, data=data, chunks=(1, *data.shape[1:]), compression="gzip", compression_opts=4, shuffle=True
         )
-    return group.create_dataset(name, data=data)
+    else:
+        ds = group.create_dataset(name, data=data)
+    check_interrupt()
+    return ds
 
 
 @contextlib.contextmanager
 def write_file(path: str | os.PathLike) -> Iterator[h5py.File]:
     """Yield a new ``h5py.File`` on a temporary file beside ``path``; flushed, synced and moved onto ``path`` when
-    the block completes, removed (``path`` untouched) when it raises."""
+    the block completes, removed (``path`` untouched) when it raises or is interrupted (Ctrl-C, SIGTERM: deferred
+    while the file is open and raised between datasets, see :mod:`torchhand.atomic`)."""
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             yield f

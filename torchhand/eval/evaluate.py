@@ -6,9 +6,24 @@ sequences padded with empty frames, smaller voxel sets with masked points), scor
 frames pooled with :func:`torchhand.eval.metrics.summarize` and writes into ``out``
 (:mod:`torchhand.eval.report`):
 
-- ``report.json``: format, machine, settings, timing, per-sequence and overall metrics, skipped files;
+- ``results/NAME.h5``: each sequence's result file (:func:`torchhand.data.write_result`), written as soon as its
+  batch is tracked, with the settings it depends on and the identity of its input file (see "Resuming");
+- ``report.json``: format, machine, settings, timing, per-sequence and overall metrics, skipped files, and the
+  list of the report's files (written last: :func:`torchhand.eval.report.write_report`);
 - ``per_sequence.csv``: one row of headline numbers per sequence;
 - ``plots/``: the worst-keypoint curve (overall and per sequence) and the error over time per sequence.
+
+The report scores what the result files hold (float32 estimates), so it can be rebuilt from them. Frames without
+voxels are left out of the error statistics and counted; a sequence with no frame to score is reported as failed.
+
+Resuming (``EvalConfig.resume``, ``torchhand eval --resume``): a sequence whose ``results/NAME.h5`` exists, reads,
+and records the same input identity (size and SHA-256 of the file's bytes; the modification time is stored but
+not compared, so a copy or a ``touch`` keeps the result) and the same :func:`result_settings` is not tracked
+again; every other one is. A run killed at any point (even SIGKILL) and resumed gives the report an uninterrupted
+run gives, timings aside: in float64 a sequence's result does not depend on the batch it was tracked in (below),
+which is why the batch size is not among the settings compared. In float32 the resumed sequences keep the
+results of their first run's batching. ``NAME`` is the report's ``NNN_stem``: inputs added before a sequence
+renumber it, and it is tracked again.
 
 A file that cannot be read (:class:`~torchhand.errors.FileFormatError`, ``OSError``), cannot be carved, or lacks
 the ground truth needed (``/keypoints`` for the metrics, ``/pose`` for ``init="pose"``) is listed under
@@ -27,26 +42,29 @@ rounding level, which the iterative tracker can grow to about 1e-5 m and a diffe
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
-from torchhand.atomic import atomic_write_text
-from torchhand.errors import FileFormatError, TorchhandError
+from torchhand.errors import FileFormatError, TorchhandError, check_device, check_output
 from torchhand.estimate import ECMConfig
 from torchhand.eval import distributed
 from torchhand.eval.report import (
     REPORT_FORMAT,
+    RESULTS_FOLDER,
     ProcessTiming,
     SequenceRecord,
     SkippedFile,
     build_report,
-    write_csv,
-    write_plots,
+    sequence_name,
+    write_report,
 )
 
 __all__ = [
@@ -54,6 +72,8 @@ __all__ = [
     "EvalConfig",
     "EvaluationError",
     "find_sequences",
+    "input_identity",
+    "result_settings",
     "evaluate",
 ]
 
@@ -78,9 +98,11 @@ class EvalConfig:
         dtype: ``"float64"`` (results independent of batching) or ``"float32"``.
         batch_size: sequences per :func:`track` call (0: all of a process's sequences in one call).
         voxel_size: voxel edge (m) for carving files without ``/points`` from their silhouettes.
-        hand, side: the hand model (:meth:`HandModel.load`).
+        hand, side, override_hand: the hand asked for (a hand file, ``"right"``/``"left"``); each file is tracked
+            with the hand it records unless ``override_hand`` (:func:`torchhand.pipeline.hand_for_file`).
         plots: write the PNG plots.
         failure_threshold: metres, see :func:`torchhand.eval.metrics.failure_rate`.
+        resume: reuse the stored result of every sequence whose input file and settings match (module docstring).
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -94,9 +116,11 @@ class EvalConfig:
     batch_size: int = 32
     voxel_size: float = 0.003
     hand: str | None = None
-    side: str = "right"
+    side: str | None = None
+    override_hand: bool = False
     plots: bool = True
     failure_threshold: float = 0.020
+    resume: bool = False
 
     def __post_init__(self):
         if self.init not in ("pose", "keypoints"):
@@ -138,11 +162,47 @@ def find_sequences(inputs: list[str | os.PathLike]) -> list[Path]:
     return out
 
 
-def _track_batch(model, items: list, config: EvalConfig) -> tuple[list[dict[str, torch.Tensor]], float]:
-    """Track several loaded sequences in one :func:`track` call; returns their per-frame results and the seconds.
+def input_identity(path: str | os.PathLike) -> dict[str, int | str]:
+    """An input file's identity, stored in its result file: ``{"size": bytes, "mtime_ns": int, "sha256": hex}``
+    (the SHA-256 of the file's bytes)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        st = os.fstat(f.fileno())
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": h.hexdigest()}
 
-    Each result is a dict of CPU tensors cut to the sequence's length: ``pose (T, 27)``, ``keypoints (T, 21, 3)``,
-    ``iterations``, ``converged``, ``empty`` ``(T,)``.
+
+def result_settings(config: EvalConfig) -> dict[str, object]:
+    """What a sequence's tracked result depends on besides its input file, as stored with the result and compared
+    by ``resume``: the ECM method, outliers, init, velocity, dtype, the carving voxel size, the hand asked for
+    (SHA-256 of its URDF, or None), the side and ``override_hand``, the device type and the package version (the
+    hand a file records is part of the file). Not the batch size, the plots or the failure threshold (the
+    metrics are computed from the results every time)."""
+    from torchhand import __version__
+    from torchhand.pipeline import HandSpec
+
+    asked = HandSpec.load(config.hand, config.side or "right") if config.hand else None
+    return {
+        "method": config.method,
+        "outliers": bool(config.outliers),
+        "init": config.init,
+        "velocity": bool(config.velocity),
+        "dtype": config.dtype,
+        "voxel_size": float(config.voxel_size),
+        "hand_urdf_sha256": None if asked is None else hashlib.sha256(asked.urdf.encode("utf-8")).hexdigest(),
+        "side": config.side,
+        "override_hand": bool(config.override_hand),
+        "device": torch.device(config.device).type,
+        "torchhand": __version__,
+    }
+
+
+def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
+    """Track several loaded sequences in one :func:`track` call; returns their results and the seconds.
+
+    Each result is a :class:`~torchhand.estimate.TrackResult` of one sequence (``S = 1``) on the CPU, cut to the
+    sequence's length.
     """
     from torchhand.estimate import track
     from torchhand.pipeline import stack_inputs
@@ -160,52 +220,140 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list[dict[str,
     out = []
     for s, it in enumerate(items):
         T = it.num_frames
-        out.append({k: getattr(res, k)[s, :T].cpu() for k in ("pose", "keypoints", "iterations", "converged", "empty")})
+        out.append(type(res)(**{f.name: getattr(res, f.name)[s : s + 1, :T].cpu() for f in dataclasses.fields(res)}))
     return out, seconds
 
 
-def _track_shard(model, indexed: list[tuple[int, Path]], config: EvalConfig) -> tuple[list[Record], float]:
-    """Load, track and collect the records of one process's sequences (in index order)."""
-    from torchhand.pipeline import UnusableSequenceError, load_for_tracking
+def _stored_record(index: int, path: Path, identity: dict, settings: str, config: EvalConfig) -> SequenceRecord | None:
+    """The record of a sequence from its stored result file when that matches the input and the settings."""
+    from torchhand.data.result import read_result
+    from torchhand.data.sequence import read_sequence
+
+    name = sequence_name(index, str(path))
+    stored = Path(config.out) / RESULTS_FOLDER / f"{name}.h5"
+    if not stored.is_file():
+        return None
+    try:
+        res = read_result(stored)
+    except (FileFormatError, OSError):
+        return None  # damaged or not a result file: tracked again, and overwritten
+    a = res["attrs"]
+    if (a.get("input_sha256"), a.get("input_size"), a.get("settings")) != (
+        identity["sha256"],
+        identity["size"],
+        settings,
+    ):
+        return None
+    seq = read_sequence(path)  # the ground truth (the same bytes as when the result was stored)
+    T = int(res["pose"].shape[0])
+    if seq.keypoints is None or seq.keypoints.shape[0] != T:
+        return None
+    return SequenceRecord(
+        index=index,
+        path=str(path),
+        carved=bool(a.get("carved", 0)),
+        mean_voxels=float(a.get("mean_voxels", 0.0)),
+        true_keypoints=seq.keypoints.cpu().double(),
+        true_pose=None if seq.pose is None else seq.pose.cpu().double(),
+        pose=res["pose"],
+        keypoints=res["keypoints"],
+        iterations=res["iterations"],
+        converged=res["converged"],
+        empty=res["empty"],
+        sparse=res["sparse"],
+        batch=int(a.get("batch", -1)),
+        batch_seconds=float(a.get("batch_seconds", 0.0)),
+        batch_frames=int(a.get("batch_frames", T)),
+        resumed=True,
+        result=f"{RESULTS_FOLDER}/{name}.h5",
+    )
+
+
+def _hand_models(dtype: torch.dtype, device) -> Callable:
+    """``model_of(hand)``: the :class:`HandModel` of a :class:`~torchhand.pipeline.HandSpec`, built once per hand."""
+    built: dict[str, object] = {}
+
+    def model_of(hand):
+        if hand.urdf not in built:
+            built[hand.urdf] = hand.model(dtype).to(device)
+        return built[hand.urdf]
+
+    return model_of
+
+
+def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) -> tuple[list[Record], float]:
+    """Load, track, store and collect the records of one process's sequences (in index order); a batch holds
+    sequences of one hand (``model_of(hand)`` gives its model). Each sequence's result file is written as soon as
+    its batch is tracked; with ``config.resume`` a sequence with a matching stored result is read, not tracked."""
+    from torchhand.data.result import write_result
+    from torchhand.pipeline import HandSpec, UnusableSequenceError, load_for_tracking
 
     records: list[Record] = []
     seconds = 0.0
-    pending: list[tuple[int, object]] = []
+    pending: list[tuple[int, object, dict]] = []
     batch_no = 0
+    settings = json.dumps(result_settings(config), sort_keys=True)
+    results_dir = Path(config.out) / RESULTS_FOLDER
 
     def flush():
         nonlocal seconds, batch_no
         if not pending:
             return
-        items = [it for _, it in pending]
-        results, dt = _track_batch(model, items, config)
+        items = [it for _, it, _ in pending]
+        results, dt = _track_batch(model_of(items[0].hand), items, config)
         seconds += dt
         frames = sum(it.num_frames for it in items)
-        for (index, it), r in zip(pending, results):
+        for (index, it, identity), r in zip(pending, results):
             seq = it.sequence
+            name = sequence_name(index, it.path)
+            mean_voxels = float(it.mask.sum(-1).double().mean())
+            attrs = {
+                **it.hand.attrs(), "method": config.method, "init": config.init, "outliers": int(config.outliers),
+                "velocity": int(config.velocity), "dtype": config.dtype, "source": it.path,
+                "input_size": identity["size"], "input_mtime_ns": identity["mtime_ns"],
+                "input_sha256": identity["sha256"], "settings": settings, "carved": int(it.carved),
+                "mean_voxels": mean_voxels, "batch": batch_no, "batch_seconds": dt, "batch_frames": frames,
+            }  # fmt: skip
+            write_result(results_dir / f"{name}.h5", r, attrs)
             records.append(
                 SequenceRecord(
                     index=index,
                     path=it.path,
                     carved=it.carved,
-                    mean_voxels=float(it.mask.sum(-1).double().mean()),
+                    mean_voxels=mean_voxels,
                     true_keypoints=seq.keypoints.cpu().double(),
                     true_pose=None if seq.pose is None else seq.pose.cpu().double(),
+                    pose=r.pose[0].float(),  # as stored: the report scores what the result files hold
+                    keypoints=r.keypoints[0].float(),
+                    iterations=r.iterations[0].int(),
+                    converged=r.converged[0],
+                    empty=r.empty[0],
+                    sparse=r.sparse[0],
                     batch=batch_no,
                     batch_seconds=dt,
                     batch_frames=frames,
-                    **r,
+                    result=f"{RESULTS_FOLDER}/{name}.h5",
                 )
             )
         batch_no += 1
         pending.clear()
 
     limit = config.batch_size or len(indexed)
+    asked = HandSpec.load(config.hand, config.side or "right") if config.hand else None
     for index, path in indexed:
         try:
-            pending.append(
-                (index, load_for_tracking(path, config.init, config.voxel_size, config.device, for_metrics=True))
-            )
+            identity = input_identity(path)
+            stored = _stored_record(index, path, identity, settings, config) if config.resume else None
+            if stored is not None:
+                records.append(stored)
+                continue
+            it = load_for_tracking(
+                path, config.init, config.voxel_size, config.device, for_metrics=True, hand=asked, side=config.side,
+                override_hand=config.override_hand,
+            )  # fmt: skip
+            if pending and not it.hand.same_hand(pending[0][1].hand):
+                flush()  # another hand: another model, another batch
+            pending.append((index, it, identity))
         except (FileFormatError, OSError) as e:
             records.append(SkippedFile(index, str(path), f"{type(e).__name__}: {e}"))
         except UnusableSequenceError as e:
@@ -227,11 +375,14 @@ def evaluate(config: EvalConfig) -> dict | None:
         sequence could be evaluated (every file skipped).
     """
     from torchhand.bench.timing import machine_info
-    from torchhand.hand.model import HandModel
 
     t_start = time.perf_counter()
+    check_device(config.device)  # before any work, and before the report folder exists
+    check_output(config.out, [*config.inputs, config.hand], folder=True, what="report folder")
     files = find_sequences(config.inputs)
     place, device = distributed.setup(config.device)
+    if place.rank == 0:  # while the evaluation runs, the folder holds no finished report (report.write_report)
+        (Path(config.out) / "report.json").unlink(missing_ok=True)
     try:
         dtype = torch.float64 if config.dtype == "float64" else torch.float32
         error: str | None = None
@@ -239,15 +390,15 @@ def evaluate(config: EvalConfig) -> dict | None:
         records: list[Record] = []
         seconds = 0.0
         try:
-            model = HandModel.load(config.hand, side=config.side, dtype=dtype).to(device)
             local = EvalConfig(**{**asdict(config), "device": device})
-            records, seconds = _track_shard(model, distributed.shard(files, place), local)
+            records, seconds = _track_shard(_hand_models(dtype, device), distributed.shard(files, place), local)
         except Exception as e:  # under torchrun: report it to the other processes instead of leaving them waiting
             if place.world_size == 1:
                 raise
             error, own_error = f"{type(e).__name__}: {e}", e
-        tracked = [r for r in records if isinstance(r, SequenceRecord)]
-        mine = ProcessTiming(place.rank, device, len(tracked), sum(r.frames for r in tracked), seconds)
+        tracked = [r for r in records if isinstance(r, SequenceRecord) and not r.resumed]
+        resumed = sum(isinstance(r, SequenceRecord) and r.resumed for r in records)
+        mine = ProcessTiming(place.rank, device, len(tracked), sum(r.frames for r in tracked), seconds, resumed)
         gathered = distributed.all_gather(place, (error, records, mine))
         if own_error is not None:
             raise own_error
@@ -268,16 +419,11 @@ def evaluate(config: EvalConfig) -> dict | None:
         timing = {
             "track_seconds": track_seconds,
             "frames_per_second": frames / max(track_seconds, 1e-12),
+            "resumed_sequences": sum(p.resumed for p in per_process),
             "per_process": [asdict(p) for p in per_process],
         }
         report = build_report(config, done, skipped, place.world_size, timing, machine_info())
-        out = Path(config.out)
-        out.mkdir(parents=True, exist_ok=True)
-        sequences = report["sequences"]
-        report["plots"] = write_plots(out, sequences, done, report["overall"]) if config.plots else None
-        write_csv(out / "per_sequence.csv", sequences)
         report["timing"]["wall_seconds"] = time.perf_counter() - t_start
-        atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
-        return report
+        return write_report(config.out, report, done, plots=config.plots)
     finally:
         distributed.teardown(place)
