@@ -52,6 +52,11 @@ def test_sparse_frame_keeps_its_start_and_is_flagged(model):
     assert not info.sparse.any() and not torch.equal(est[2], init[2])
 
 
+def test_sparse_fraction_is_checked():
+    with pytest.raises(ValueError, match="sparse_fraction"):
+        ECMConfig(sparse_fraction=-0.1)
+
+
 def test_sparse_threshold_against_the_simulations():
     """The default fraction flags none of the simulated wave's frames, with half or 90% of the voxels dropped or
     a 2 mm jitter (which makes the spacing estimate small), and every frame of 1 to 50 voxels."""

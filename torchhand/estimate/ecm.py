@@ -86,7 +86,9 @@ class ECMConfig:
             jitter on 3 mm voxels: the default 0.02 (about 180 voxels of 3 mm for the default hand) leaves all
             of these fitted and flags a frame of a few dozen voxels. A sparse frame is not fitted: like an empty
             one it keeps its starting pose (a few voxels do not determine 27 parameters, and a fit to them moves
-            the hand centimetres and claims convergence), reported ``converged=False``.
+            the hand centimetres and claims convergence), reported ``converged=False``. The spacing of a few
+            scattered voxels overstates the voxel size: :func:`~torchhand.estimate.tracker.track` estimates it
+            once per sequence, and a caller of :func:`ecm` with such frames should give ``voxel_size``.
     """
 
     method: str = "exact"
@@ -114,6 +116,8 @@ class ECMConfig:
             raise ValueError(f"ECMConfig.outlier_density: expected 'box' or 'occupied', got {self.outlier_density!r}")
         if self.method not in ("exact", "paper"):
             raise ValueError(f"ECMConfig.method: expected 'exact' or 'paper', got {self.method!r}")
+        if not self.sparse_fraction >= 0:
+            raise ValueError(f"ECMConfig.sparse_fraction: expected a fraction >= 0, got {self.sparse_fraction!r}")
 
 
 @dataclass
