@@ -3,7 +3,15 @@ import warnings
 import pytest
 import torch
 
-from torchhand.errors import DeviceError, DTypeError, ModelError, NonFiniteError, ShapeError, TorchhandError
+from torchhand.errors import (
+    DeviceError,
+    DTypeError,
+    ModelError,
+    NonFiniteError,
+    ShapeError,
+    TorchhandError,
+    TorchhandWarning,
+)
 from torchhand.hand.model import HandModel, retract_pose
 from torchhand.hand.shape import HandShape
 
@@ -307,7 +315,7 @@ def test_fit_keypoints_scale_and_side_checks(model64):
     bad = k.clone()
     bad[2] *= 1000
     bad[5] *= mirror
-    with pytest.warns(UserWarning, match="1 of 8 sets") as record:
+    with pytest.warns(TorchhandWarning, match="1 of 8 sets") as record:
         fit = model64.fit_keypoints(bad)
     assert len(record) == 2 and fit.shape == (8, 27) and torch.isfinite(fit).all()
     # value checks off: no check

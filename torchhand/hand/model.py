@@ -25,6 +25,7 @@ from torchhand.errors import (
     DTypeError,
     ModelError,
     TorchhandError,
+    TorchhandWarning,
     check_same_device,
     check_tensor,
     value_checks_enabled,
@@ -92,7 +93,7 @@ def _report(n: int, total: int, message: str) -> None:
     """A failed input check on ``n`` of ``total`` sets: an error when it is most of them, else a warning."""
     if 2 * n > total:
         raise ModelError(message)
-    warnings.warn(f"{message}; all sets are fitted", stacklevel=4)
+    warnings.warn(f"{message}; all sets are fitted", TorchhandWarning, stacklevel=4)
 
 
 def retract_pose(pose: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
@@ -470,7 +471,8 @@ class HandModel(nn.Module):
         :meth:`keypoint_scale_and_side`: a set whose bones are not 0.5x to 2x the model's (keypoints in
         millimetres are 1000x) or that is the mirror image of the model's hand (the other side's keypoints).
         When more than half of the sets fail a check, that is a :class:`~torchhand.errors.ModelError` (the whole
-        input is of the wrong unit or side); when fewer do, a warning with their count, and all are fitted.
+        input is of the wrong unit or side); when fewer do, a :class:`~torchhand.errors.TorchhandWarning` with
+        their count, and all are fitted.
 
         Returns ``pose (..., 27)`` (and a :class:`SolverInfo` with ``return_info``).
         """
