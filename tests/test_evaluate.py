@@ -113,12 +113,17 @@ def test_csv_and_plots(single):
 
 
 def test_results_independent_of_batching(single, data, tmp_path, one_thread):
-    _, r = single
+    out, r = single
     files = [str(data / "b_random.h5"), str(data / "a_wave.h5")]  # another order, one sequence per batch
     rep = evaluate(EvalConfig(inputs=files, out=str(tmp_path), batch_size=1, plots=False))
     by_path = {Path(s["path"]).name: s for s in _strip_timing(rep["sequences"])}
     for s in _strip_timing(r["sequences"]):
         o = dict(by_path[Path(s["path"]).name])
+        # the stored float32 results of the float64 tracking: equal, or one unit in the last place apart
+        a, b = read_result(out / s["result"]), read_result(tmp_path / o["result"])
+        for k in ("pose", "keypoints"):
+            torch.testing.assert_close(a[k], b[k], rtol=1.2e-7, atol=1e-7)
+        assert torch.equal(a["iterations"], b["iterations"]) and torch.equal(a["converged"], b["converged"])
         for k in ("index", "name", "path", "result"):
             o[k] = s[k]
         # float64 tracking agrees to ~1e-12; the report scores the float32 values the result files hold, whose
