@@ -15,7 +15,7 @@ import torch
 
 from torchhand.data import hdf5
 from torchhand.data.sequence import SequenceContents, inspect_sequence, read_frame
-from torchhand.errors import ShapeError
+from torchhand.errors import FileFormatError, ShapeError, TorchhandError
 from torchhand.observe.voxels import pad_stack
 
 __all__ = ["SequenceDataset", "collate_padded"]
@@ -31,14 +31,29 @@ class SequenceDataset(torch.utils.data.Dataset):
     Args:
         files: a folder (its ``*.h5`` and ``*.hdf5`` files, sorted by name), one file, or a list of files.
         transform: optional callable applied to each item dict.
+        keys: the per-frame datasets to read (of ``points``, ``mask``, ``labels``, ``silhouettes``, ``pose``,
+            ``keypoints``; ``mask`` comes with ``points``); default: all the files have. Only these are read.
+        num_points: with ``M``, each item holds a random subset of ``M`` of its frame's valid voxels (drawn with
+            replacement when the frame has fewer; ``mask`` then marks the ``M`` draws valid, and is all False for
+            a frame without voxels), so items of all frames have the same shape and PyTorch's default collate
+            works. The draw depends only on ``(seed, epoch, index)``: the same in every worker and every run;
+            call :meth:`set_epoch` to draw anew each epoch.
+        seed: the seed of those draws.
 
     Items are dicts of CPU tensors: ``points (N, 3)``, ``mask (N,)``, ``labels (N,)``, ``silhouettes
-    (C, H, W)``, ``pose (27,)``, ``keypoints (21, 3)`` when the file has them, and ``sequence`` (index of the
-    file) and ``frame`` (index in the file), 0-d long tensors. Files with different N need
-    :func:`collate_padded`.
+    (C, H, W)``, ``pose (27,)``, ``keypoints (21, 3)`` when the file has them (or those of ``keys``), and
+    ``sequence`` (index of the file) and ``frame`` (index in the file), 0-d long tensors. Files with different
+    N need :func:`collate_padded` (or ``num_points``).
     """
 
-    def __init__(self, files: str | os.PathLike | Sequence[str | os.PathLike], transform: Any = None):
+    def __init__(
+        self,
+        files: str | os.PathLike | Sequence[str | os.PathLike],
+        transform: Any = None,
+        keys: Sequence[str] | None = None,
+        num_points: int | None = None,
+        seed: int = 0,
+    ):
         if isinstance(files, str | os.PathLike):
             root = os.fspath(files)
             if os.path.isdir(root):
@@ -53,6 +68,17 @@ class SequenceDataset(torch.utils.data.Dataset):
         for p in paths:
             with hdf5.open_file(p) as f:
                 self._contents.append(inspect_sequence(p, f))
+        self.keys = _check_keys(keys, num_points)
+        if self.keys is not None:
+            for p, c in zip(paths, self._contents):
+                missing = [k for k in self.keys if k not in c.present]
+                if missing:
+                    raise FileFormatError(f"{p}: no /{', /'.join(missing)} for keys {list(self.keys)}")
+        if num_points is not None and (isinstance(num_points, bool) or int(num_points) != num_points or num_points < 1):
+            raise TorchhandError(f"num_points: expected a positive int or None, got {num_points!r}")
+        self.num_points = None if num_points is None else int(num_points)
+        self.seed = int(seed)
+        self.epoch = 0
         self.frame_counts: list[int] = [c.num_frames for c in self._contents]
         self._starts: list[int] = np.concatenate([[0], np.cumsum(self.frame_counts, dtype=np.int64)]).tolist()
         self._handles: dict[int, dict[int, h5py.File]] = {}
@@ -80,12 +106,37 @@ class SequenceDataset(torch.utils.data.Dataset):
         s, t = self.locate(int(index))
         where = self.paths[s]
         try:
-            item = read_frame(where, self._handle(s), self._contents[s], t)
+            item = read_frame(where, self._handle(s), self._contents[s], t, self.keys)
         except OSError as e:
             raise hdf5.damaged(where, e) from e
+        if self.num_points is not None and "points" in item:
+            item = self._subsample(item, int(index) % len(self))
         item["sequence"] = torch.tensor(s, dtype=torch.long)
         item["frame"] = torch.tensor(t, dtype=torch.long)
         return self.transform(item) if self.transform is not None else item
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw the ``num_points`` subsets of epoch ``epoch`` (call it in each process, e.g. before each epoch)."""
+        self.epoch = int(epoch)
+
+    def _subsample(self, item: dict[str, torch.Tensor], index: int) -> dict[str, torch.Tensor]:
+        """``num_points`` of the frame's valid voxels, drawn from ``(seed, epoch, index)`` alone."""
+        M = self.num_points
+        valid = torch.nonzero(item["mask"]).squeeze(1)
+        # one seed per (seed, epoch, index), the same in every process (no hash randomisation)
+        g = torch.Generator().manual_seed(((self.seed * 1_000_003 + self.epoch) * 1_000_033 + index) % 2**63)
+        n = valid.numel()
+        if n >= M:
+            pick = valid[torch.randperm(n, generator=g)[:M]]
+        elif n:
+            pick = valid[torch.randint(n, (M,), generator=g)]
+        out = dict(item)
+        for k in PAD_VALUES:
+            if k in item:
+                x = item[k]
+                out[k] = x[pick] if n else torch.full((M, *x.shape[1:]), PAD_VALUES[k], dtype=x.dtype)
+        out["mask"] = torch.full((M,), n > 0, dtype=torch.bool)
+        return out
 
     def close(self) -> None:
         """Close the files this process opened."""
@@ -101,6 +152,22 @@ class SequenceDataset(torch.utils.data.Dataset):
 
 #: the ragged entries of an item (their first dim is N) and their padding values
 PAD_VALUES = {"points": 0.0, "mask": False, "labels": -1}
+#: the per-frame datasets an item can hold
+FRAME_KEYS = ("points", "mask", "labels", "silhouettes", "pose", "keypoints")
+
+
+def _check_keys(keys: Sequence[str] | None, num_points: int | None) -> tuple[str, ...] | None:
+    if keys is None:
+        return None
+    if isinstance(keys, str):
+        keys = (keys,)
+    keys = tuple(keys)
+    unknown = [k for k in keys if k not in FRAME_KEYS]
+    if unknown or not keys:
+        raise TorchhandError(f"keys: expected some of {list(FRAME_KEYS)}, got {list(keys)}")
+    if ("points" in keys or "labels" in keys) and "mask" not in keys:
+        keys = keys + ("mask",)  # the valid voxels come with them
+    return keys
 
 
 def collate_padded(batch: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

@@ -30,6 +30,7 @@ Shapes: T frames, N voxels (padded), C cameras, H/W image, J = 21 keypoints, D =
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -390,15 +391,23 @@ def foreign_objects(path: str | os.PathLike) -> list[str]:
     return out
 
 
-def read_frame(where: str, f: h5py.File, contents: SequenceContents, t: int) -> dict[str, torch.Tensor]:
-    """Frame ``t`` of an open, inspected sequence file (see :func:`read_sequence_frame`); HDF5 failures raise
-    ``OSError``, which the callers turn into :class:`FileFormatError`."""
+def read_frame(
+    where: str, f: h5py.File, contents: SequenceContents, t: int, names: Sequence[str] | None = None
+) -> dict[str, torch.Tensor]:
+    """Frame ``t`` of an open, inspected sequence file (see :func:`read_sequence_frame`): the per-frame datasets
+    ``names`` (default: all present), which must be present. HDF5 failures raise ``OSError``, which the callers
+    turn into :class:`FileFormatError`."""
     T = contents.num_frames
     if not -T <= t < T:
         raise IndexError(f"{where}: frame {t} is outside the sequence of {T} frames")
     t = t % T
+    if names is None:
+        names = contents.present
+    missing = [n for n in names if n not in contents.present]
+    if missing:
+        raise FileFormatError(f"{where}: no /{', /'.join(missing)} (the file has {', '.join(contents.present)})")
     item: dict[str, torch.Tensor] = {}
-    for name in contents.present:
+    for name in names:
         arr = f[name][t]
         hdf5.check_values(where, name, arr)
         item[name] = _to_torch(name, arr)
