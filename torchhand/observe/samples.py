@@ -1,0 +1,123 @@
+"""Labels of synthetic training samples, batched over samples: occupancy grids in hand-centred cubes, projected
+keypoints with their in-image flags, and the ``voxels`` sample of a batch of poses.
+
+These are the tensor stages of label generation; the shard files live in :mod:`torchhand.data.labels`.
+
+Shapes: B samples, N voxels (padded), G grid cells per side, C cameras, J = 21 keypoints.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
+from torchhand.hand.model import HandModel
+from torchhand.layout import NUM_KEYPOINTS
+from torchhand.observe.simulate import SimulationConfig, simulate_voxels
+
+__all__ = ["hand_centred_origin", "occupancy_grid", "project_keypoints", "voxel_samples"]
+
+
+def hand_centred_origin(points: torch.Tensor, mask: torch.Tensor, grid_size: int, voxel_size: float) -> torch.Tensor:
+    """Centres of cell ``(0, 0, 0)`` ``(B, 3)`` of ``grid_size^3`` cubes of ``voxel_size`` cells centred on each
+    sample's voxel bounding box, on the voxel lattice's phase when the voxels lie on one (so a voxel centre is a
+    cell centre). A sample without voxels gets a cube centred at the origin."""
+    check_tensor(points, "B N 3", "points")
+    check_shape(mask, tuple(points.shape[:-1]), "mask")
+    big = torch.finfo(points.dtype).max
+    lo = torch.where(mask[..., None], points, big).amin(1)
+    hi = torch.where(mask[..., None], points, -big).amax(1)
+    centre = torch.where(mask.any(1, keepdim=True), 0.5 * (lo + hi), torch.zeros_like(lo))
+    anchor = torch.where(mask.any(1, keepdim=True), lo, torch.zeros_like(lo))  # a voxel centre, when there is one
+    half = (grid_size - 1) / 2
+    steps = torch.round((centre - anchor) / voxel_size - half)  # whole cells from the anchor to cell 0
+    return anchor + steps * voxel_size
+
+
+def occupancy_grid(
+    points: torch.Tensor, mask: torch.Tensor, origin: torch.Tensor, voxel_size: float, grid_size: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cells ``(B, G, G, G)`` bool (x-major: ``grid[b, i, j, k]`` is centred at ``origin[b] + voxel_size (i, j,
+    k)``) that hold a valid point (nearest cell centre), and the number ``(B,)`` of valid points that fell outside.
+
+    Args:
+        points: ``(B, N, 3)``; mask: ``(B, N)`` bool; origin: ``(B, 3)`` centres of cell ``(0, 0, 0)``.
+    """
+    check_tensor(points, "B N 3", "points")
+    B, N = points.shape[:2]
+    check_shape(mask, (B, N), "mask")
+    check_tensor(origin, f"{B} 3", "origin")
+    if mask.dtype != torch.bool:
+        raise DTypeError(f"mask: expected a bool tensor, got {mask.dtype}")
+    if not (isinstance(grid_size, int) and grid_size >= 1) or not voxel_size > 0:
+        raise TorchhandError(
+            f"grid_size and voxel_size: expected an int >= 1 and a size > 0, got {grid_size}, {voxel_size}"
+        )
+    G = grid_size
+    idx = torch.round((points.double() - origin.double()[:, None]) / voxel_size).long()  # (B, N, 3)
+    inside = ((idx >= 0) & (idx < G)).all(-1) & mask
+    flat = (idx[..., 0] * G + idx[..., 1]) * G + idx[..., 2]
+    flat = torch.where(inside, flat + torch.arange(B, device=points.device)[:, None] * G**3, 0)
+    grid = torch.zeros(B * G**3, dtype=torch.bool, device=points.device)
+    grid[flat[inside]] = True
+    return grid.view(B, G, G, G), (mask & ~inside).sum(1)
+
+
+def project_keypoints(
+    keypoints: torch.Tensor, K: torch.Tensor, T_cam_world: torch.Tensor, image_size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixels ``(B, C, 21, 2)`` (``u`` along the width, integer pixel centres) of keypoints ``(B, 21, 3)`` in
+    per-sample rigs ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, and whether each is in front of its camera
+    and inside the ``(H, W)`` image ``(B, C, 21)`` (pixels of keypoints behind a camera are NaN-free but
+    meaningless: use the flag)."""
+    check_tensor(keypoints, f"B {NUM_KEYPOINTS} 3", "keypoints")
+    B = keypoints.shape[0]
+    sizes = check_tensor(K, f"{B} C 3 3", "K")
+    check_tensor(T_cam_world, f"{B} {sizes['C']} 4 4", "T_cam_world")
+    H, W = (int(v) for v in image_size)
+    x = (T_cam_world[:, :, None, :3, :3] @ keypoints[:, None, :, :, None]).squeeze(-1) + T_cam_world[:, :, None, :3, 3]
+    z = x[..., 2]
+    front = z > 1e-9
+    uvw = (K[:, :, None] @ x[..., None]).squeeze(-1)
+    uv = uvw[..., :2] / torch.where(front, z, torch.ones_like(z))[..., None]
+    inside = (uv[..., 0] > -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] > -0.5) & (uv[..., 1] < H - 0.5)
+    return uv, front & inside
+
+
+def voxel_samples(
+    model: HandModel,
+    poses: torch.Tensor,
+    voxel_size: float = 0.003,
+    grid_size: int = 64,
+    config: SimulationConfig | None = None,
+) -> dict[str, torch.Tensor]:
+    """The ``voxels`` labels of a batch of poses ``(B, 27)`` of one hand, in one batched pass.
+
+    Returns a dict (the names of :data:`torchhand.data.labels.LABEL_KEYS`): ``points (B, N, 3)``, ``mask``,
+    ``labels`` (filled-solid voxels of ``voxel_size`` with the noise of ``config``), ``grid (B, G, G, G)`` in a
+    cube centred on each sample's voxels, ``grid_origin (B, 3)``, ``voxel_size (B,)``, ``pose``, ``keypoints
+    (B, 21, 3)``, ``side (B,)``, and ``grid_outside (B,)``, the number of voxels the cube missed (0 unless the
+    cube is too small for the hand).
+    """
+    check_tensor(poses, "B 27", "poses")
+    if poses.shape[0] == 0:
+        raise ShapeError("poses: expected at least one sample, got shape (0, 27)")
+    config = config or SimulationConfig(voxel_size=voxel_size)
+    if config.voxel_size != voxel_size:
+        raise TorchhandError(f"config.voxel_size {config.voxel_size} differs from voxel_size {voxel_size}")
+    points, mask, labels = simulate_voxels(model, poses, config)
+    origin = hand_centred_origin(points, mask, grid_size, voxel_size)
+    grid, outside = occupancy_grid(points, mask, origin, voxel_size, grid_size)
+    B = poses.shape[0]
+    return {
+        "points": points,
+        "mask": mask,
+        "labels": labels,
+        "grid": grid,
+        "grid_origin": origin,
+        "voxel_size": points.new_full((B,), voxel_size),
+        "pose": poses,
+        "keypoints": model.keypoints(poses),
+        "side": torch.full((B,), int(model.side == "left"), dtype=torch.long, device=poses.device),
+        "grid_outside": outside,
+    }
