@@ -3,7 +3,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchhand.errors import ModelError, ShapeError, TorchhandError
+from torchhand.errors import ModelError, NonFiniteError, ShapeError, TorchhandError
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape
 
@@ -96,3 +96,53 @@ def test_shape_file_errors_name_the_file(tmp_path):
     bad.write_text('{"format": "torchhand.shape", "lengths": [[1, 2]]}')
     with pytest.raises(TorchhandError, match="bad.json"):
         HandShape.load(bad)
+
+
+# ---------------------------------------------------------------------------------------------- flat vector
+def _sampled(n=3):
+    from torchhand.hand.anthropometry import sample_shapes
+
+    return sample_shapes(n, generator=torch.Generator().manual_seed(5))
+
+
+def test_vector_names_and_size():
+    names = HandShape.vector_names()
+    assert len(names) == len(set(names)) == 52 == HandShape().to_vector().shape[0]
+    assert names[:3] == ("thumb_length_0", "thumb_length_1", "thumb_length_2") and names[-1] == "palm_radius"
+    v = HandShape().to_vector()
+    assert v.dtype == torch.float64 and v.dim() == 1
+    assert v[names.index("middle_base_y")] == HandShape().bases[2][1]
+    assert v[names.index("thumb_yaw")] == HandShape().thumb_rpy[2]
+
+
+@pytest.mark.parametrize("which", ["default", "scaled", "sampled"])
+def test_vector_round_trip_is_exact(which):
+    shapes = {"default": [HandShape()], "scaled": [HandShape().scaled(0.87), HandShape().scaled(1.13)]}
+    for s in shapes.get(which) or _sampled():
+        v = s.to_vector()
+        back = HandShape.from_vector(v, name=s.name)
+        assert back == s
+        assert torch.equal(back.to_vector(), v)
+        assert HandShape.from_vector(v.numpy().tolist(), side="left", name=s.name) == s
+        assert s.to_vector(dtype=torch.float32).dtype == torch.float32
+
+
+def test_vector_bad_input():
+    v = HandShape().to_vector()
+    with pytest.raises(ShapeError):
+        HandShape.from_vector(v[:51])
+    with pytest.raises(ShapeError):
+        HandShape.from_vector(v.reshape(4, 13))
+    with pytest.raises(ShapeError):
+        HandShape.from_vector("not numbers")
+    bad = v.clone()
+    bad[7] = float("nan")
+    with pytest.raises(NonFiniteError, match="middle_length_1"):
+        HandShape.from_vector(bad)
+    for i in (0, 20, 51):
+        bad = v.clone()
+        bad[i] = -0.01
+        with pytest.raises(ModelError, match=HandShape.vector_names()[i]):
+            HandShape.from_vector(bad)
+    with pytest.raises(ModelError):
+        HandShape.from_vector(v, side="both")

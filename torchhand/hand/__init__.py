@@ -15,11 +15,14 @@ _LAZY = {
     "HandState": "torchhand.hand.model",
     "retract_pose": "torchhand.hand.model",
     "motions": "torchhand.hand.motions",
+    "sample_shapes": "torchhand.hand.anthropometry",
+    "sample_shape_vectors": "torchhand.hand.anthropometry",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.hand import motions
+    from torchhand.hand.anthropometry import sample_shape_vectors, sample_shapes
     from torchhand.hand.model import HandModel, HandState, retract_pose
     from torchhand.hand.shape import HandShape
 

@@ -21,10 +21,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from torchhand.atomic import atomic_write_text
-from torchhand.errors import ModelError, ShapeError
+from torchhand.errors import ModelError, NonFiniteError, ShapeError
 from torchhand.layout import DIGITS, KEYPOINT_NAMES, NUM_KEYPOINTS, PHALANGES
 
-__all__ = ["HandShape", "joint_limits_deg", "rpy_to_matrix"]
+__all__ = ["HandShape", "SHAPE_VECTOR_SIZE", "joint_limits_deg", "rpy_to_matrix"]
 
 _DEG = math.pi / 180.0
 # Joint limits in degrees (see assets/README.md for the sources).
@@ -50,6 +50,27 @@ def joint_limits_deg(name: str) -> tuple[float, float]:
 
 
 Vec3 = tuple[float, float, float]
+
+
+def _vector_names() -> tuple[str, ...]:
+    digits = [f"{d}_{kind}_{i}" for kind in ("length", "radius") for d in DIGITS for i in range(3)]
+    bases = [f"{d}_base_{a}" for d in DIGITS for a in "xyz"]
+    return (
+        *digits,
+        *bases,
+        "thumb_roll",
+        "thumb_pitch",
+        "thumb_yaw",
+        "wrist_x",
+        "wrist_y",
+        "wrist_z",
+        "palm_radius",
+    )
+
+
+_VECTOR_NAMES = _vector_names()
+#: length of :meth:`HandShape.to_vector` (52)
+SHAPE_VECTOR_SIZE = len(_VECTOR_NAMES)
 
 
 def _vec(v) -> Vec3:
@@ -174,6 +195,73 @@ class HandShape:
         """Whether ``other`` has the same dimensions (every field but the ``name``, exactly): a hand's identity is
         its values, so a renamed hand is the same hand and a rescaled one is not."""
         return isinstance(other, HandShape) and dataclasses.replace(other, name=self.name) == self
+
+    # ------------------------------------------------------------------ flat vector
+    @staticmethod
+    def vector_names() -> tuple[str, ...]:
+        """Names of the 52 entries of :meth:`to_vector`, in order (metres and radians):
+
+        ``<digit>_length_<i>`` (15: thumb, index, middle, ring, little; segment ``i = 0, 1, 2`` from proximal to
+        distal), ``<digit>_radius_<i>`` (15, same order), ``<digit>_base_<x|y|z>`` (15), ``thumb_roll
+        thumb_pitch thumb_yaw`` (3), ``wrist_x wrist_y wrist_z`` (3), ``palm_radius`` (1).
+        """
+        return _VECTOR_NAMES
+
+    def to_vector(self, dtype=None, device=None):
+        """The shape as a flat tensor ``(52,)`` in :meth:`vector_names` order (default ``torch.float64``).
+
+        The vector always describes the right hand (a :class:`HandShape` is one): a left hand is its mirror image
+        and has the same vector, so the side is carried beside the vector (a flag in labels), never in it. In
+        float64 the round trip ``HandShape.from_vector(s.to_vector(), name=s.name) == s`` is exact; float32 rounds.
+        """
+        import torch
+
+        values = [x for table in (self.lengths, self.radii, self.bases) for row in table for x in row]
+        values += [*self.thumb_rpy, *self.wrist, self.palm_radius]
+        return torch.tensor(values, dtype=torch.float64).to(device=device, dtype=dtype or torch.float64)
+
+    @classmethod
+    def from_vector(cls, v, side: str = "right", name: str = "from_vector") -> HandShape:
+        """The shape of a flat vector ``(52,)`` (tensor, array or sequence; :meth:`vector_names` order).
+
+        Args:
+            v: the vector, as :meth:`to_vector` writes it (any float dtype; read as float64).
+            side: ``"right"`` or ``"left"``: which hand the vector was taken from. Checked only: the vector of a
+                left hand is that of its right mirror image (see :meth:`to_vector`), so the result is the same
+                right-hand shape; build the left hand with ``HandModel.from_shape(shape, side="left")``.
+            name: the returned shape's name.
+
+        Raises:
+            ShapeError: not 52 values. NonFiniteError: NaN or inf. ModelError: a non-positive length or radius,
+            or a bad ``side``.
+        """
+        if side not in ("right", "left"):
+            raise ModelError(f"HandShape.from_vector: side must be 'right' or 'left', got {side!r}")
+        if hasattr(v, "detach"):
+            v = v.detach().cpu().double().numpy()
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ShapeError(f"HandShape.from_vector: expected {SHAPE_VECTOR_SIZE} numbers, got {v!r} ({e})") from None
+        if a.shape != (SHAPE_VECTOR_SIZE,):
+            raise ShapeError(f"HandShape.from_vector: expected shape ({SHAPE_VECTOR_SIZE},), got {a.shape}")
+        if not np.isfinite(a).all():
+            bad = [_VECTOR_NAMES[i] for i in np.flatnonzero(~np.isfinite(a))]
+            raise NonFiniteError(f"HandShape.from_vector: expected finite values, got NaN or inf at {bad}")
+        sizes = a[:30]
+        if (sizes <= 0).any() or a[51] <= 0:
+            bad = [_VECTOR_NAMES[i] for i in [*np.flatnonzero(sizes <= 0), *([51] if a[51] <= 0 else [])]]
+            raise ModelError(f"HandShape.from_vector: expected positive lengths and radii, got <= 0 at {bad}")
+        t = a[:45].reshape(3, 5, 3)
+        return cls(
+            lengths=tuple(_vec(r) for r in t[0]),
+            radii=tuple(_vec(r) for r in t[1]),
+            bases=tuple(_vec(r) for r in t[2]),
+            thumb_rpy=_vec(a[45:48]),
+            wrist=_vec(a[48:51]),
+            palm_radius=float(a[51]),
+            name=name,
+        )
 
     # ------------------------------------------------------------------ JSON
     def to_dict(self) -> dict:

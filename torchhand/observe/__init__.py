@@ -21,6 +21,9 @@ _LAZY = {
     "simulate_voxels": "torchhand.observe.simulate",
     "render_sequence": "torchhand.observe.simulate",
     "visual_hull": "torchhand.observe.simulate",
+    "random_rig": "torchhand.observe.rigs",
+    "place_in_view": "torchhand.observe.rigs",
+    "Placement": "torchhand.observe.rigs",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
@@ -28,6 +31,7 @@ if TYPE_CHECKING:
     from torchhand.observe.cameras import Cameras, default_rig
     from torchhand.observe.grid import Grid
     from torchhand.observe.render import render_silhouettes
+    from torchhand.observe.rigs import Placement, place_in_view, random_rig
     from torchhand.observe.sfs import ProjectionCache, carve
     from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
     from torchhand.observe.voxels import fill_cylinders
