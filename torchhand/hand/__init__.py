@@ -17,13 +17,16 @@ _LAZY = {
     "motions": "torchhand.hand.motions",
     "sample_shapes": "torchhand.hand.anthropometry",
     "sample_shape_vectors": "torchhand.hand.anthropometry",
+    "PosePrior": "torchhand.hand.prior",
+    "prior": "torchhand.hand.prior",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
-    from torchhand.hand import motions
+    from torchhand.hand import motions, prior
     from torchhand.hand.anthropometry import sample_shape_vectors, sample_shapes
     from torchhand.hand.model import HandModel, HandState, retract_pose
+    from torchhand.hand.prior import PosePrior
     from torchhand.hand.shape import HandShape
 
 __all__ = list(_LAZY)
