@@ -427,13 +427,53 @@ def _run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------------------------- generate
+def _add_generate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=["voxels"], default="voxels", help="what each sample holds")
+    p.add_argument("--samples", type=int, default=1000)
+    p.add_argument("--shard-size", type=int, default=256, help="samples per shard file")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shards", metavar="K,K,...", help="only these shards (e.g. for the jobs of a job array)")
+    p.add_argument("--voxel-size", type=float, default=0.003)
+    p.add_argument("--grid-size", type=int, default=64, help="cells per side of the occupancy cube")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder of the shards and manifest.json")
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from torchhand.generate import GenerateConfig, generate
+
+    check_device(args.device)
+    check_output(args.out, folder=True, what="--out")
+    shards = None
+    if args.shards:
+        try:
+            shards = [int(k) for k in args.shards.split(",")]
+        except ValueError:
+            raise CliError(f"--shards: expected comma-separated shard indices, got {args.shards!r}") from None
+    cfg = GenerateConfig(
+        preset=args.preset, samples=args.samples, shard_size=args.shard_size, seed=args.seed, out=args.out,
+        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, shards=shards, progress=True,
+    )  # fmt: skip
+    manifest = generate(cfg)
+    if manifest is not None:
+        total = sum(s["bytes"] for s in manifest["shards"])
+        print(
+            f"wrote {args.out}/manifest.json: {manifest['samples']} samples in {len(manifest['shards'])} shards "
+            f"({manifest['made_now']} made now), {total / manifest['samples'] / 1024:.1f} kB per sample"
+        )
+    elif shards is not None:
+        print(f"wrote shards {shards} of {args.out} (the manifest comes with the last missing shard)")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------------- bench
 def _add_bench(p: argparse.ArgumentParser) -> None:
     # the names of torchhand.bench.runner.SUITES, written out so that --help imports no benchmark code
     p.add_argument(
         "--suite",
         metavar="NAMES",
-        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, or 'all' "
+        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, or 'all' "
         "(default: carving, tracking and the Adam baseline)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
@@ -465,11 +505,12 @@ COMMANDS = [
     ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
     (
         "bench",
-        "benchmark suites: model, observe, ecm, accuracy, baseline, startup (tables and JSON)",
+        "benchmark suites: model, observe, ecm, accuracy, baseline, startup, prior (tables and JSON)",
         _add_bench,
         _run_bench,
     ),
     ("eval", "track many sequence files and score them against ground truth -> REPORT_DIR", _add_eval, _run_eval),
+    ("generate", "synthetic training labels in shards, resumable (torchrun too) -> DIR", _add_generate, _run_generate),
 ]
 
 

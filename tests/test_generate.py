@@ -1,0 +1,122 @@
+"""Tests of torchhand.generate: deterministic shards, resume, job-array shards, torchrun, a real kill."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchhand.atomic import PAUSE_ENV
+from torchhand.cli import main
+from torchhand.data.dataset import LabelDataset
+from torchhand.errors import TorchhandError
+from torchhand.generate import GenerateConfig, config_hash, shard_plan
+
+SMALL = ["--samples", "10", "--shard-size", "4", "--voxel-size", "0.006", "--grid-size", "32"]
+
+
+def checksums(folder: Path) -> dict[str, str]:
+    return {s["file"]: s["sha256"] for s in json.loads((folder / "manifest.json").read_text())["shards"]}
+
+
+def run(tmp: Path, *extra: str) -> int:
+    return main(["generate", *SMALL, "--out", str(tmp), *extra])
+
+
+def test_shards_manifest_and_dataset(tmp_path):
+    assert run(tmp_path / "a") == 0
+    m = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert [s["samples"] for s in m["shards"]] == [4, 4, 2] and m["samples"] == 10
+    assert [s["first_sample"] for s in m["shards"]] == [0, 4, 8]
+    ds = LabelDataset(tmp_path / "a", keys=("grid", "pose", "keypoints", "points"), num_points=64)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=10)))  # PyTorch's default collate
+    assert batch["grid"].shape == (10, 32, 32, 32) and batch["points"].shape == (10, 64, 3)
+    assert torch.equal(batch["index"], torch.arange(10))
+    from torchhand import HandModel
+
+    torch.testing.assert_close(batch["keypoints"], HandModel().keypoints(batch["pose"]), atol=1e-6, rtol=0)
+    assert not [p for p in (tmp_path / "a").iterdir() if p.name.startswith(".")]
+
+
+def test_same_config_same_bytes_any_shard_alone(tmp_path):
+    run(tmp_path / "a")
+    run(tmp_path / "b", "--shards", "1")  # a job of a job array: one shard, no manifest yet
+    assert not (tmp_path / "b" / "manifest.json").exists()
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["shard_00001.h5"]
+    run(tmp_path / "b", "--shards", "2,0")  # the other jobs; the last one writes the manifest
+    assert checksums(tmp_path / "a") == checksums(tmp_path / "b")
+    run(tmp_path / "c", "--seed", "1")
+    assert set(checksums(tmp_path / "c").values()).isdisjoint(checksums(tmp_path / "a").values())
+
+
+def test_resume_makes_only_what_is_missing(tmp_path):
+    out = tmp_path / "a"
+    run(out)
+    before = checksums(out)
+    stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("shard_*.h5")}
+    (out / "shard_00001.h5").unlink()
+    time.sleep(0.01)
+    assert run(out) == 0
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["made_now"] == 1 and checksums(out) == before
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("shard_*.h5") if p.name != "shard_00001.h5"} == {
+        k: v for k, v in stamps.items() if k != "shard_00001.h5"
+    }
+    (out / "shard_00002.h5").write_bytes(b"garbage")  # not a shard: made again
+    run(out)
+    assert checksums(out) == before
+
+
+def test_config_validation_and_hash():
+    base = GenerateConfig(samples=10, shard_size=4)
+    assert shard_plan(base) == [(0, 0, 4), (1, 4, 4), (2, 8, 2)]
+    assert config_hash(base) == config_hash(GenerateConfig(samples=10, shard_size=4, out="elsewhere", shards=[1]))
+    assert config_hash(base) != config_hash(GenerateConfig(samples=10, shard_size=5))
+    for bad in ({"samples": 0}, {"preset": "nope"}, {"voxel_size": 1.0}, {"shards": [3]}, {"seed": -1}):
+        with pytest.raises(TorchhandError):
+            GenerateConfig(**{"samples": 10, "shard_size": 4, **bad})
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert run(tmp_path / "a", "--shards", "x") == 1
+    assert run(tmp_path / "a", "--shards", "9") == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "--shards" in err[0] and "shards" in err[1]
+
+
+@pytest.mark.slow
+def test_torchrun_gives_the_same_shards(tmp_path):
+    run(tmp_path / "one")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "torchhand",
+           "generate", *SMALL, "--out", str(tmp_path / "two")]  # fmt: skip
+    subprocess.run(cmd, check=True, capture_output=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert checksums(tmp_path / "two") == checksums(tmp_path / "one")
+    assert json.loads((tmp_path / "two" / "manifest.json").read_text())["processes"] == 2
+
+
+@pytest.mark.slow
+def test_kill9_then_rerun_completes_to_the_same_checksums(tmp_path):
+    run(tmp_path / "ref")
+    out = tmp_path / "killed"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", PAUSE_ENV: "30"}
+    proc = subprocess.Popen([sys.executable, "-m", "torchhand", "generate", *SMALL, "--out", str(out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        end = time.monotonic() + 120
+        while not list(out.glob(".shard_00000.h5.tmp-*")):  # the first shard's write is held before its rename
+            assert proc.poll() is None and time.monotonic() < end
+            time.sleep(0.01)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert not list(out.glob("shard_*.h5")) and not (out / "manifest.json").exists()  # nothing looks complete
+    assert run(out) == 0
+    assert checksums(out) == checksums(tmp_path / "ref")
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # the killed write's temp is gone

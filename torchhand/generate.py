@@ -1,0 +1,223 @@
+"""``torchhand generate``: synthetic training labels in shards, resumable and sharded over processes.
+
+A run of ``samples`` samples is cut into shards of ``shard_size`` (the last one may be shorter), written to
+``out/shard_NNNNN.h5`` in the label format (:mod:`torchhand.data.labels`), plus ``out/manifest.json`` (the
+config, versions, per-shard sample ranges, sizes and SHA-256 checksums), written last and atomically.
+
+- **Deterministic**: shard ``k`` depends only on the config and ``k`` (its random numbers come from a generator
+  seeded by ``(seed, k)``), so any shard can be regenerated alone (``shards=[3, 7]``) bit for bit, and the output
+  is the same for any number of processes. The shard size is part of the config.
+- **Resumable**: a shard file exists only complete (atomic writes), and records the hash of the config that made
+  it; a rerun of the same command writes only the shards that are missing (or were made with another config).
+- **Scale-out**: under ``torchrun`` rank ``r`` of ``w`` takes the shards ``k % w == r``; rank 0 writes the manifest
+  after all ranks are done. ``shards=`` serves the job arrays of a cluster scheduler (each job a list of shards;
+  a final run without ``shards`` completes nothing and writes the manifest).
+
+Presets: ``voxels`` (filled-solid voxels with segment labels as points + mask and as a ``grid_size^3`` occupancy
+grid in a hand-centred cube, the pose, keypoints, side and the hand's shape vector when there is one).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from torchhand.atomic import atomic_write_text
+from torchhand.errors import TorchhandError, check_device
+from torchhand.layout import PALM_R
+
+__all__ = ["GENERATE_FORMAT", "GenerateConfig", "shard_plan", "generate_shard", "generate", "config_hash"]
+
+GENERATE_FORMAT = "torchhand.generate"
+PRESETS = ("voxels",)
+
+
+@dataclass
+class GenerateConfig:
+    """What :func:`generate` makes (everything that changes a sample is part of :func:`config_hash`).
+
+    Attributes:
+        preset: ``"voxels"``.
+        samples: the number of samples. shard_size: samples per shard. seed: of every random number.
+        out: the output folder. device: where samples are computed (results are stored from the CPU).
+        voxel_size: voxel edge (m). grid_size: cells per side of the occupancy cube.
+        joint_margin: joint angles are drawn this far (rad) inside their limits.
+        shards: only these shard indices (None: all).
+        progress: show a progress bar over shards.
+    """
+
+    preset: str = "voxels"
+    samples: int = 1000
+    shard_size: int = 256
+    seed: int = 0
+    out: str = "labels"
+    device: str = "cpu"
+    voxel_size: float = 0.003
+    grid_size: int = 64
+    joint_margin: float = 0.05
+    shards: list[int] | None = None
+    progress: bool = False
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise TorchhandError(f"preset: expected one of {list(PRESETS)}, got {self.preset!r}")
+        for name in ("samples", "shard_size", "grid_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise TorchhandError(f"{name}: expected an int >= 1, got {v!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise TorchhandError(f"seed: expected an int >= 0, got {self.seed!r}")
+        if not (0 < self.voxel_size <= 0.02):
+            raise TorchhandError(f"voxel_size: expected a size in (0, 0.02] m, got {self.voxel_size!r}")
+        if not (0 <= self.joint_margin < 0.5):
+            raise TorchhandError(f"joint_margin: expected a margin in [0, 0.5) rad, got {self.joint_margin!r}")
+        n = self.num_shards
+        if self.shards is not None:
+            bad = [k for k in self.shards if not (isinstance(k, int) and 0 <= k < n)]
+            if bad:
+                raise TorchhandError(f"shards: expected indices in [0, {n}), got {bad}")
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.samples / self.shard_size)
+
+
+def config_hash(config: GenerateConfig) -> str:
+    """SHA-256 (hex, 16 digits) of the settings that change samples (not ``out``, ``device``, ``shards``,
+    ``progress``), and of the package version: shards with another hash are made again on resume."""
+    from torchhand import __version__
+
+    keep = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "device", "shards", "progress")}
+    text = json.dumps({"version": __version__, **keep}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def shard_plan(config: GenerateConfig) -> list[tuple[int, int, int]]:
+    """``(shard index, first sample, number of samples)`` of every shard."""
+    return [
+        (k, k * config.shard_size, min(config.shard_size, config.samples - k * config.shard_size))
+        for k in range(config.num_shards)
+    ]
+
+
+def _random_orientations(n: int, generator: torch.Generator) -> torch.Tensor:
+    """Axis-angle ``(n, 3)`` of rotations uniform over SO(3) (normalised Gaussian quaternions)."""
+    q = torch.randn(n, 4, generator=generator, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    q = torch.where(q[:, :1] < 0, -q, q)
+    w, v = q[:, 0].clamp(max=1.0), q[:, 1:]
+    s = v.norm(dim=-1).clamp(min=1e-12)
+    return v * (2 * torch.atan2(s, w) / s)[:, None]
+
+
+def generate_shard(config: GenerateConfig, k: int, model=None) -> dict[str, torch.Tensor]:
+    """The samples of shard ``k`` as CPU tensors (the label names of :data:`torchhand.data.labels.LABEL_KEYS`)."""
+    from torchhand.hand.model import HandModel
+    from torchhand.observe.samples import voxel_samples
+
+    plan = shard_plan(config)
+    if not 0 <= k < len(plan):
+        raise TorchhandError(f"shard: expected an index in [0, {len(plan)}), got {k}")
+    _, _, count = plan[k]
+    g = torch.Generator().manual_seed(config.seed * 1_000_003 + k)
+    dev = check_device(config.device)
+    model = model or HandModel().to(dev)
+    poses = model.random_pose(count, generator=g, margin=config.joint_margin).cpu()
+    poses[:, PALM_R] = _random_orientations(count, g).to(poses.dtype)
+    out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
+    out.pop("grid_outside")
+    return {name: v.cpu() for name, v in out.items()}
+
+
+def _shard_path(out: Path, k: int) -> Path:
+    return out / f"shard_{k:05d}.h5"
+
+
+def _complete(path: Path, chash: str, count: int) -> bool:
+    """Whether ``path`` is a readable shard of this config with ``count`` samples."""
+    from torchhand.data import hdf5
+    from torchhand.data.labels import inspect_label_shard
+    from torchhand.errors import FileFormatError
+
+    if not path.exists():
+        return False
+    try:
+        with hdf5.open_file(path) as f:
+            info = inspect_label_shard(str(path), f)
+    except (FileFormatError, OSError):
+        return False
+    return info.attrs.get("config_hash") == chash and info.num_samples == count
+
+
+def generate(config: GenerateConfig) -> dict | None:
+    """Make the shards of ``config`` that are missing, then (on rank 0, with every shard present) the manifest.
+
+    Returns the manifest dict (``None`` on other ranks, or when shards are still missing because ``shards``
+    named only some).
+    """
+    from torchhand.data.labels import file_sha256, write_label_shard
+    from torchhand.eval import distributed
+    from torchhand.hand.model import HandModel
+
+    check_device(config.device)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    place, device = distributed.setup(config.device)
+    try:
+        chash = config_hash(config)
+        plan = shard_plan(config)
+        wanted = plan if config.shards is None else [plan[k] for k in sorted(set(config.shards))]
+        mine = [p for i, p in enumerate(wanted) if i % place.world_size == place.rank]
+        model = HandModel().to(device)
+        made, t0 = 0, time.perf_counter()
+        for k, first, count in tqdm(mine, desc="shards", unit="shard", disable=not config.progress):
+            path = _shard_path(out, k)
+            if _complete(path, chash, count):
+                continue
+            samples = generate_shard(dataclasses.replace(config, device=device), k, model)
+            attrs = {"config_hash": chash, "shard": k, "preset": config.preset, "seed": config.seed}
+            write_label_shard(path, samples, first_sample=first, attrs=attrs)
+            made += 1
+        seconds = time.perf_counter() - t0
+        counts = distributed.all_gather(place, (made, seconds))
+        if place.rank != 0:
+            return None
+        if not all(_complete(_shard_path(out, k), chash, count) for k, _, count in plan):
+            return None
+        from torchhand import __version__
+
+        manifest = {
+            "format": GENERATE_FORMAT,
+            "version": 1,
+            "torchhand": __version__,
+            "torch": torch.__version__,
+            "config": {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "shards", "progress")},
+            "config_hash": chash,
+            "samples": config.samples,
+            "made_now": sum(c[0] for c in counts),
+            "seconds_now": max(c[1] for c in counts),
+            "processes": place.world_size,
+            "shards": [
+                {
+                    "file": _shard_path(out, k).name,
+                    "first_sample": first,
+                    "samples": count,
+                    "bytes": os.path.getsize(_shard_path(out, k)),
+                    "sha256": file_sha256(_shard_path(out, k)),
+                }
+                for k, first, count in plan
+            ],
+        }
+        atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+        return manifest
+    finally:
+        distributed.teardown(place)
