@@ -19,6 +19,7 @@ from torchhand.bench.baseline import ChamferFit
 from torchhand.bench.ecm import EcmBenchConfig
 from torchhand.bench.model import ModelBenchConfig
 from torchhand.bench.observe import ObserveBenchConfig
+from torchhand.bench.prior import PriorBenchConfig
 from torchhand.bench.startup import REFERENCE, StartupBenchConfig
 from torchhand.bench.timing import (
     QUICK_TIMING,
@@ -92,6 +93,7 @@ def tiny_run(tmp_path_factory):
                                         basin_scales=(0.5,), **common),
         "startup": StartupBenchConfig(repeats=1, warmup=0, commands=("import torchhand",), probe_modules=False,
                                       **common),
+        "prior": PriorBenchConfig(samples=200, bins=10, **common),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -223,6 +225,17 @@ def test_startup_suite(tiny_run):
     assert r["minus_torch_s"] == pytest.approx(r["times_s"][0] - rows[REFERENCE]["times_s"][0])
     assert list(s["targets"]) == ["import torchhand - import torch <= 1 s"]
     assert s["passed"] == all(s["targets"].values()) and s["heavy_modules_loaded"] == {}
+
+
+def test_prior_suite(tiny_run):
+    s, out = tiny_run[0]["suites"]["prior"], tiny_run[1]
+    rows = {r["sampler"]: r for r in s["rows"]}
+    assert list(rows) == ["prior", "uniform"] and all(r["samples"] == 200 for r in rows.values())
+    assert rows["prior"]["frac_overlap_gt_2mm"] < rows["uniform"]["frac_overlap_gt_2mm"]
+    (sampling,) = s["sampling"]
+    assert sampling["samples_per_s"] > 0 and 0 <= sampling["rejection_rate"] < 1 and sampling["rounds"] >= 1
+    assert s["plot"] == str(out / "bench_cpu_prior_joints.png") and Path(s["plot"]).stat().st_size > 1000
+    assert list(s["targets"]) == ["prior_frac_overlap_gt_2mm<0.01"]
 
 
 @pytest.mark.slow

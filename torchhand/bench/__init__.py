@@ -5,7 +5,8 @@
 - :mod:`~torchhand.bench.suite`: what a suite is (config dataclass, ``run(config) -> dict``, ``show``).
 - :mod:`~torchhand.bench.workloads`: seeded random hand frames shared by the suites.
 - suites: :mod:`~torchhand.bench.model`, :mod:`~torchhand.bench.observe`, :mod:`~torchhand.bench.ecm`,
-  :mod:`~torchhand.bench.accuracy`, :mod:`~torchhand.bench.baseline`, :mod:`~torchhand.bench.startup`.
+  :mod:`~torchhand.bench.accuracy`, :mod:`~torchhand.bench.baseline`, :mod:`~torchhand.bench.startup`,
+  :mod:`~torchhand.bench.prior`.
 - :mod:`~torchhand.bench.runner`: the registry, the calibration around each suite, one JSON file.
 """
 

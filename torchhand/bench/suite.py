@@ -1,7 +1,8 @@
 """What a benchmark suite is: a config dataclass, a function config -> JSON-ready dict, and its tables.
 
 Every suite module (:mod:`~torchhand.bench.model`, :mod:`~torchhand.bench.observe`, :mod:`~torchhand.bench.ecm`,
-:mod:`~torchhand.bench.accuracy`, :mod:`~torchhand.bench.baseline`, :mod:`~torchhand.bench.startup`) defines a
+:mod:`~torchhand.bench.accuracy`, :mod:`~torchhand.bench.baseline`, :mod:`~torchhand.bench.startup`,
+:mod:`~torchhand.bench.prior`) defines a
 subclass of :class:`SuiteConfig`, a ``run(config) -> dict`` and a ``show(result)`` that prints its tables, and
 registers them as a :class:`Suite`. :mod:`torchhand.bench.runner` runs suites with the contention calibration
 around each and writes one JSON file.
