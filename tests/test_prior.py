@@ -46,11 +46,9 @@ def _naive_distance(p0, p1, q0, q1, k=401):
 
 def test_segment_distance_known_answers():
     z = torch.zeros(3, dtype=torch.float64)
-    x, y = torch.eye(3, dtype=torch.float64)[0], torch.eye(3, dtype=torch.float64)[1]
+    x, y, up = torch.eye(3, dtype=torch.float64)
     # crossing at a right angle one unit apart
-    assert segment_distance(-x, x, -y + 2 * z + torch.tensor([0, 0, 1.0]), y + torch.tensor([0, 0, 1.0])).item() == (
-        pytest.approx(1.0)
-    )
+    assert segment_distance(-x, x, up - y, up + y).item() == pytest.approx(1.0)
     # parallel, overlapping in extent
     assert segment_distance(z, x, y, y + x).item() == pytest.approx(1.0)
     # collinear, apart: endpoint to endpoint

@@ -10,7 +10,8 @@ spherical grasps). Each mode ``m`` is a Gaussian ``N(mu_m, Sigma_m)`` in joint s
 * a *spread* factor loads on the finger abductions (index towards the thumb, ring and little away from it);
 * the DIP follows the PIP: ``dip = 2/3 pip + e`` with a small independent ``e`` (:data:`DIP_PER_PIP`).
 
-:meth:`PosePrior.sample` draws a mode, a Gaussian around it, clamps into the model's limits, rejects poses whose
+:meth:`PosePrior.sample` draws a mode, a Gaussian around it, clamps into the model's limits (so a joint at a
+limit, such as a straight PIP at 0, carries a point mass there), rejects poses whose
 digits interpenetrate (:func:`overlap` above ``tolerance``, 2 mm) and redraws those (batched, at most
 ``max_rounds`` rounds), and sets the palm: rotation uniform over SO(3) (normalised Gaussian quaternions) or
 uniform within a geodesic ball of ``orientation`` radians around ``centre`` (every direction fixed in the hand
@@ -135,7 +136,7 @@ def _loadings() -> torch.Tensor:
         digit = DIGITS.index(name.split("_", 1)[0])
         kind = _kind(name)
         a = 0.0
-        if kind == "flex" and not name.endswith("_abd"):
+        if kind == "flex":
             a = _CURL_LOADING
             C[i, NUM_JOINTS : NUM_JOINTS + len(DIGITS)] = a * L[digit]
         elif kind == "abd" and digit > 0 and spread_sign[DIGITS[digit]] != 0.0:
