@@ -226,3 +226,20 @@ def test_energy_gradcheck(model64, prior64):
 def test_prior_spread_is_checked(model64):
     with pytest.raises(TorchhandError):
         PosePrior(model64, spread=0.0)
+
+
+def test_energy_leading_dims_and_dtypes(model64, prior64):
+    pose = prior64.sample(6, torch.Generator().manual_seed(8))
+    e = prior64.energy(pose.reshape(2, 3, 27))
+    assert e.shape == (2, 3) and torch.allclose(e.reshape(6), prior64.energy(pose))
+    e32 = prior64.energy(pose.float())
+    assert e32.dtype == torch.float32 and torch.allclose(e32.double(), prior64.energy(pose), rtol=1e-4, atol=1e-3)
+
+
+def test_left_hand_is_the_mirror(model64):
+    left = HandModel(side="left", dtype=torch.float64)
+    poses = model64.random_pose(64, generator=torch.Generator().manual_seed(9))
+    assert torch.allclose(overlap(left, poses), overlap(model64, poses), atol=1e-12)
+    prior = PosePrior(left)
+    assert bool((overlap(left, prior.mode_poses()) == 0).all())
+    assert bool((overlap(left, prior.sample(200, torch.Generator().manual_seed(0))) <= OVERLAP_TOLERANCE).all())
