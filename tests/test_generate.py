@@ -120,3 +120,18 @@ def test_kill9_then_rerun_completes_to_the_same_checksums(tmp_path):
     assert run(out) == 0
     assert checksums(out) == checksums(tmp_path / "ref")
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # the killed write's temp is gone
+
+
+def test_prior_poses_do_not_interpenetrate_and_uniform_ones_do(tmp_path):
+    from torchhand import HandModel
+    from torchhand.hand.prior import overlap
+
+    run(tmp_path / "p")
+    run(tmp_path / "u", "--poses", "uniform")
+    model = HandModel()
+    prior = LabelDataset(tmp_path / "p", keys=("pose",))
+    uniform = LabelDataset(tmp_path / "u", keys=("pose",))
+    p = torch.stack([prior[i]["pose"] for i in range(10)])
+    u = torch.stack([uniform[i]["pose"] for i in range(10)])
+    assert (overlap(model, p) <= 0.002 + 1e-6).all()
+    assert not torch.equal(p, u)

@@ -436,6 +436,7 @@ def _add_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shards", metavar="K,K,...", help="only these shards (e.g. for the jobs of a job array)")
     p.add_argument("--voxel-size", type=float, default=0.003)
     p.add_argument("--grid-size", type=int, default=64, help="cells per side of the occupancy cube")
+    p.add_argument("--poses", choices=["prior", "uniform"], default="prior", help="the pose prior or uniform angles")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the shards and manifest.json")
 
@@ -453,7 +454,8 @@ def _run_generate(args: argparse.Namespace) -> int:
             raise CliError(f"--shards: expected comma-separated shard indices, got {args.shards!r}") from None
     cfg = GenerateConfig(
         preset=args.preset, samples=args.samples, shard_size=args.shard_size, seed=args.seed, out=args.out,
-        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, shards=shards, progress=True,
+        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, poses=args.poses, shards=shards,
+        progress=True,
     )  # fmt: skip
     manifest = generate(cfg)
     if manifest is not None:

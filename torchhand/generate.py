@@ -14,7 +14,7 @@ config, versions, per-shard sample ranges, sizes and SHA-256 checksums), written
   a final run without ``shards`` completes nothing and writes the manifest).
 
 Presets: ``voxels`` (filled-solid voxels with segment labels as points + mask and as a ``grid_size^3`` occupancy
-grid in a hand-centred cube, the pose, keypoints, side and the hand's shape vector when there is one).
+grid in a hand-centred cube, the pose, keypoints and side), poses from the pose prior.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
 from torchhand.errors import TorchhandError, check_device
+from torchhand.hand.prior import PosePrior, uniform_rotations
 from torchhand.layout import PALM_R
 
 __all__ = ["GENERATE_FORMAT", "GenerateConfig", "shard_plan", "generate_shard", "generate", "config_hash"]
@@ -50,7 +51,10 @@ class GenerateConfig:
         samples: the number of samples. shard_size: samples per shard. seed: of every random number.
         out: the output folder. device: where samples are computed (results are stored from the CPU).
         voxel_size: voxel edge (m). grid_size: cells per side of the occupancy cube.
-        joint_margin: joint angles are drawn this far (rad) inside their limits.
+        poses: ``"prior"`` (:class:`torchhand.hand.prior.PosePrior`: grasp-like modes, no interpenetration, uniform
+            orientation) or ``"uniform"`` (independent uniform joint angles, ``joint_margin`` rad inside their
+            limits, uniform orientation).
+        joint_margin: see ``poses``.
         shards: only these shard indices (None: all).
         progress: show a progress bar over shards.
     """
@@ -63,11 +67,14 @@ class GenerateConfig:
     device: str = "cpu"
     voxel_size: float = 0.003
     grid_size: int = 64
+    poses: str = "prior"
     joint_margin: float = 0.05
     shards: list[int] | None = None
     progress: bool = False
 
     def __post_init__(self):
+        if self.poses not in ("prior", "uniform"):
+            raise TorchhandError(f"poses: expected 'prior' or 'uniform', got {self.poses!r}")
         if self.preset not in PRESETS:
             raise TorchhandError(f"preset: expected one of {list(PRESETS)}, got {self.preset!r}")
         for name in ("samples", "shard_size", "grid_size"):
@@ -109,16 +116,6 @@ def shard_plan(config: GenerateConfig) -> list[tuple[int, int, int]]:
     ]
 
 
-def _random_orientations(n: int, generator: torch.Generator) -> torch.Tensor:
-    """Axis-angle ``(n, 3)`` of rotations uniform over SO(3) (normalised Gaussian quaternions)."""
-    q = torch.randn(n, 4, generator=generator, dtype=torch.float64)
-    q = q / q.norm(dim=-1, keepdim=True)
-    q = torch.where(q[:, :1] < 0, -q, q)
-    w, v = q[:, 0].clamp(max=1.0), q[:, 1:]
-    s = v.norm(dim=-1).clamp(min=1e-12)
-    return v * (2 * torch.atan2(s, w) / s)[:, None]
-
-
 def generate_shard(config: GenerateConfig, k: int, model=None) -> dict[str, torch.Tensor]:
     """The samples of shard ``k`` as CPU tensors (the label names of :data:`torchhand.data.labels.LABEL_KEYS`)."""
     from torchhand.hand.model import HandModel
@@ -131,8 +128,11 @@ def generate_shard(config: GenerateConfig, k: int, model=None) -> dict[str, torc
     g = torch.Generator().manual_seed(config.seed * 1_000_003 + k)
     dev = check_device(config.device)
     model = model or HandModel().to(dev)
-    poses = model.random_pose(count, generator=g, margin=config.joint_margin).cpu()
-    poses[:, PALM_R] = _random_orientations(count, g).to(poses.dtype)
+    if config.poses == "prior":
+        poses = PosePrior(model).sample(count, generator=g, orientation="uniform")
+    else:
+        poses = model.random_pose(count, generator=g, margin=config.joint_margin).cpu()
+        poses[:, PALM_R] = uniform_rotations(count, g).to(poses.dtype)
     out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
     out.pop("grid_outside")
     return {name: v.cpu() for name, v in out.items()}
