@@ -27,6 +27,8 @@ def test_seeded_reproducibility():
     b, mb = sample_shape_vectors(20, generator=torch.Generator().manual_seed(3))
     c, _ = sample_shape_vectors(20, generator=torch.Generator().manual_seed(4))
     assert torch.equal(a, b) and torch.equal(ma, mb) and not torch.equal(a, c)
+    prefix, _ = sample_shape_vectors(7, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(prefix, a[:7])  # the first k hands of n are the k hands
     s1 = sample_shapes(20, generator=torch.Generator().manual_seed(3))
     assert all(torch.equal(s.to_vector(), v) for s, v in zip(s1, a, strict=True))
 

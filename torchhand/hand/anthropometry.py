@@ -27,8 +27,10 @@ How a sample is made (every step batched, float64):
    proximal segment's radius) follows the sex's percentiles (normal, SD from the 5th-95th spread), correlated
    with the hand breadth (``rho_breadth_finger``, 0.6, assumed).
 
-The topology and the thumb's orientation are the default hand's, so every sample is a valid URDF and
-:class:`~torchhand.hand.model.HandModel` (``side="left"`` mirrors it). Lengths in metres.
+Each hand uses one row of 20 uniform draws, so the first ``k`` hands of ``n`` drawn from one generator state are
+the ``k`` drawn from it (prefix-stable). The topology and the thumb's orientation are the default hand's, so
+every sample is a valid URDF and :class:`~torchhand.hand.model.HandModel` (``side="left"`` mirrors it).
+Lengths in metres.
 """
 
 from __future__ import annotations
@@ -133,14 +135,14 @@ def sample_shape_vectors(
     base = HandShape() if base is None else base
     f64 = torch.float64
 
-    def normal(*size):
-        return torch.randn(*size, generator=generator, dtype=f64).clamp(-_Z_CLAMP, _Z_CLAMP)
-
-    # draw every random number up front, in a fixed order, so sample i depends only on the generator state
-    u_sex = torch.rand(n, generator=generator, dtype=f64)
-    z = normal(n, 3)  # length, breadth, finger breadth (independent standard scores)
-    z_seg = normal(n, 5, 3)
-    z_palm = normal(n)
+    # one row of 20 uniform numbers per hand (sex, then 19 standard scores by the inverse normal CDF): the draws
+    # are prefix-stable, the first k hands of a draw of n are the draw of k from the same generator state
+    u = torch.rand(n, 20, generator=generator, dtype=f64)
+    u_sex = u[:, 0]
+    z_all = torch.special.ndtri(u[:, 1:]).clamp(-_Z_CLAMP, _Z_CLAMP)
+    z = z_all[:, :3]  # length, breadth, finger breadth (independent standard scores)
+    z_seg = z_all[:, 3:18].reshape(n, 5, 3)
+    z_palm = z_all[:, 18]
     male = (u_sex < 0.5) if sex is None else torch.full((n,), sex == "male")
 
     def by_sex(key: str) -> tuple[torch.Tensor, torch.Tensor]:
