@@ -146,3 +146,38 @@ def test_placement_is_seeded_and_reports_failures(model64):
         place_in_view(model64, poses, cams, max_tries=0)
     with pytest.raises(ShapeError):
         place_in_view(model64, poses[:, :20], cams)
+
+
+def test_views_containing_agrees_with_points_on_the_cylinder_surfaces(model64):
+    """The sphere test (fast path) against many points on every cylinder's surface and caps (naive path)."""
+    cams = random_rig(6, resolution=(96, 128), generator=torch.Generator().manual_seed(9), fov=(35.0, 45.0))
+    poses = _poses(model64, 48, seed=4)
+    g = torch.Generator().manual_seed(10)
+    poses[:, :3] = 0.12 * (2 * torch.rand(48, 3, generator=g, dtype=torch.float64) - 1)  # some cut by the borders
+    points, radius = hand_points(model64, poses)
+    fast = views_containing(cams.to(dtype=torch.float64), points, radius)
+    start, end, r, _ = model64.cylinders(poses)  # (B, P, 3), (P,)
+    axis = end - start
+    a = axis / axis.norm(dim=-1, keepdim=True)
+    e1 = torch.linalg.cross(a, torch.tensor([0.3, 0.5, 0.8], dtype=torch.float64).expand_as(a))
+    e1 = e1 / e1.norm(dim=-1, keepdim=True)
+    e2 = torch.linalg.cross(a, e1)
+    t = torch.linspace(0, 1, 9, dtype=torch.float64)
+    phi = torch.linspace(0, 2 * math.pi, 25, dtype=torch.float64)[:-1]
+    ring = phi.cos()[:, None, None, None] * e1 + phi.sin()[:, None, None, None] * e2  # (24, B, P, 3)
+    surface = start + t[:, None, None, None, None] * axis + r[:, None] * ring[None]  # (9, 24, B, P, 3)
+    surface = surface.permute(2, 0, 1, 3, 4).reshape(48, -1, 3)
+    naive = _seen_by_projection(cams.to(dtype=torch.float64), torch.cat([surface, points], 1))
+    assert bool((naive | ~fast).all())  # whatever the sphere test accepts, every surface point confirms
+    assert fast.any() and not fast.all()  # the test cut some hands and kept others
+    assert (naive & ~fast).float().mean() < 0.1  # and it is not much stricter than the surface points
+
+
+def test_placement_in_float32(model64):
+    model = HandModel()  # float32
+    cams = random_rig(5, generator=torch.Generator().manual_seed(11))
+    poses = _poses(model64, 32, seed=5).float()
+    out = place_in_view(model, poses, cams, min_views=2, generator=torch.Generator().manual_seed(12))
+    assert out.poses.dtype == torch.float32 and bool(out.accepted.all())
+    seen = _seen_by_projection(cams.to(dtype=torch.float64), hand_points(model64, out.poses.double())[0])
+    assert bool((seen.sum(-1) >= 2).all())
