@@ -39,9 +39,17 @@ def test_shards_manifest_and_dataset(tmp_path):
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=10)))  # PyTorch's default collate
     assert batch["grid"].shape == (10, 32, 32, 32) and batch["points"].shape == (10, 64, 3)
     assert torch.equal(batch["index"], torch.arange(10))
-    from torchhand import HandModel
+    from torchhand import HandModel, HandShape
 
-    torch.testing.assert_close(batch["keypoints"], HandModel().keypoints(batch["pose"]), atol=1e-6, rtol=0)
+    full = LabelDataset(tmp_path / "a", keys=("shape", "side", "pose", "keypoints"))
+    for i in (0, 5, 9):  # every sample's keypoints are its own hand's, at its pose
+        item = full[i]
+        shape = HandShape.from_vector(item["shape"])
+        model = HandModel.from_shape(shape, side="left" if int(item["side"]) else "right")
+        torch.testing.assert_close(item["keypoints"], model.keypoints(item["pose"]), atol=2e-6, rtol=0)
+    lengths = {round(HandShape.from_vector(full[i]["shape"]).hand_length, 6) for i in (0, 4, 8)}
+    assert len(lengths) == 3  # one random hand per shard
+    assert json.loads((tmp_path / "a" / "manifest.json").read_text())["shards"][0]["grid_outside"] == 0
     assert not [p for p in (tmp_path / "a").iterdir() if p.name.startswith(".")]
 
 

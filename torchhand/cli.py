@@ -437,6 +437,7 @@ def _add_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--voxel-size", type=float, default=0.003)
     p.add_argument("--grid-size", type=int, default=64, help="cells per side of the occupancy cube")
     p.add_argument("--poses", choices=["prior", "uniform"], default="prior", help="the pose prior or uniform angles")
+    p.add_argument("--hands", choices=["random", "default"], default="random", help="a random hand per shard or ours")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the shards and manifest.json")
 
@@ -454,7 +455,8 @@ def _run_generate(args: argparse.Namespace) -> int:
             raise CliError(f"--shards: expected comma-separated shard indices, got {args.shards!r}") from None
     cfg = GenerateConfig(
         preset=args.preset, samples=args.samples, shard_size=args.shard_size, seed=args.seed, out=args.out,
-        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, poses=args.poses, shards=shards,
+        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, poses=args.poses, hands=args.hands,
+        shards=shards,
         progress=True,
     )  # fmt: skip
     manifest = generate(cfg)

@@ -14,7 +14,8 @@ config, versions, per-shard sample ranges, sizes and SHA-256 checksums), written
   a final run without ``shards`` completes nothing and writes the manifest).
 
 Presets: ``voxels`` (filled-solid voxels with segment labels as points + mask and as a ``grid_size^3`` occupancy
-grid in a hand-centred cube, the pose, keypoints and side), poses from the pose prior.
+grid in a hand-centred cube, the pose, keypoints, the hand's shape vector and side), poses from the pose prior,
+one random hand per shard.
 """
 
 from __future__ import annotations
@@ -33,7 +34,9 @@ from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
 from torchhand.errors import TorchhandError, check_device
+from torchhand.hand.anthropometry import sample_shapes
 from torchhand.hand.prior import PosePrior, uniform_rotations
+from torchhand.hand.shape import HandShape
 from torchhand.layout import PALM_R
 
 __all__ = ["GENERATE_FORMAT", "GenerateConfig", "shard_plan", "generate_shard", "generate", "config_hash"]
@@ -55,6 +58,9 @@ class GenerateConfig:
             orientation) or ``"uniform"`` (independent uniform joint angles, ``joint_margin`` rad inside their
             limits, uniform orientation).
         joint_margin: see ``poses``.
+        hands: ``"random"`` (one hand per shard from the published anthropometry,
+            :func:`torchhand.hand.anthropometry.sample_shapes`, left or right at random) or ``"default"`` (the
+            default right hand). Every sample stores its hand's ``shape`` vector and ``side``.
         shards: only these shard indices (None: all).
         progress: show a progress bar over shards.
     """
@@ -68,6 +74,7 @@ class GenerateConfig:
     voxel_size: float = 0.003
     grid_size: int = 64
     poses: str = "prior"
+    hands: str = "random"
     joint_margin: float = 0.05
     shards: list[int] | None = None
     progress: bool = False
@@ -75,6 +82,8 @@ class GenerateConfig:
     def __post_init__(self):
         if self.poses not in ("prior", "uniform"):
             raise TorchhandError(f"poses: expected 'prior' or 'uniform', got {self.poses!r}")
+        if self.hands not in ("random", "default"):
+            raise TorchhandError(f"hands: expected 'random' or 'default', got {self.hands!r}")
         if self.preset not in PRESETS:
             raise TorchhandError(f"preset: expected one of {list(PRESETS)}, got {self.preset!r}")
         for name in ("samples", "shard_size", "grid_size"):
@@ -116,8 +125,10 @@ def shard_plan(config: GenerateConfig) -> list[tuple[int, int, int]]:
     ]
 
 
-def generate_shard(config: GenerateConfig, k: int, model=None) -> dict[str, torch.Tensor]:
-    """The samples of shard ``k`` as CPU tensors (the label names of :data:`torchhand.data.labels.LABEL_KEYS`)."""
+def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+    """The samples of shard ``k`` as CPU tensors (the label names of :data:`torchhand.data.labels.LABEL_KEYS`), and
+    counts about them: ``grid_outside``, the voxels that fell outside their occupancy cubes (0 unless the cube is
+    too small for the hand). ``model`` (the default hand on the device) saves building it for every shard."""
     from torchhand.hand.model import HandModel
     from torchhand.observe.samples import voxel_samples
 
@@ -127,15 +138,22 @@ def generate_shard(config: GenerateConfig, k: int, model=None) -> dict[str, torc
     _, _, count = plan[k]
     g = torch.Generator().manual_seed(config.seed * 1_000_003 + k)
     dev = check_device(config.device)
-    model = model or HandModel().to(dev)
+    shape = None
+    if config.hands == "random":  # one hand and side per shard, drawn first from the shard's generator
+        shape = sample_shapes(1, generator=g, names=[f"generated_{config.seed}_{k}"])[0]
+        side = "left" if bool(torch.rand((), generator=g) < 0.5) else "right"
+        model = HandModel.from_shape(shape, side=side).to(dev)
+    elif model is None:
+        model = HandModel().to(dev)
     if config.poses == "prior":
         poses = PosePrior(model).sample(count, generator=g, orientation="uniform")
     else:
         poses = model.random_pose(count, generator=g, margin=config.joint_margin).cpu()
         poses[:, PALM_R] = uniform_rotations(count, g).to(poses.dtype)
     out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
-    out.pop("grid_outside")
-    return {name: v.cpu() for name, v in out.items()}
+    stats = {"grid_outside": int(out.pop("grid_outside").sum())}
+    out["shape"] = (HandShape() if shape is None else shape).to_vector().expand(count, -1)
+    return {name: v.cpu() for name, v in out.items()}, stats
 
 
 def _shard_path(out: Path, k: int) -> Path:
@@ -158,6 +176,14 @@ def _complete(path: Path, chash: str, count: int) -> bool:
     return info.attrs.get("config_hash") == chash and info.num_samples == count
 
 
+def _shard_attr(path: Path, name: str):
+    from torchhand.data import hdf5
+    from torchhand.data.labels import inspect_label_shard
+
+    with hdf5.open_file(path) as f:
+        return inspect_label_shard(str(path), f).attrs.get(name)
+
+
 def generate(config: GenerateConfig) -> dict | None:
     """Make the shards of ``config`` that are missing, then (on rank 0, with every shard present) the manifest.
 
@@ -177,14 +203,14 @@ def generate(config: GenerateConfig) -> dict | None:
         plan = shard_plan(config)
         wanted = plan if config.shards is None else [plan[k] for k in sorted(set(config.shards))]
         mine = [p for i, p in enumerate(wanted) if i % place.world_size == place.rank]
-        model = HandModel().to(device)
+        model = HandModel().to(device) if config.hands == "default" else None
         made, t0 = 0, time.perf_counter()
         for k, first, count in tqdm(mine, desc="shards", unit="shard", disable=not config.progress):
             path = _shard_path(out, k)
             if _complete(path, chash, count):
                 continue
-            samples = generate_shard(dataclasses.replace(config, device=device), k, model)
-            attrs = {"config_hash": chash, "shard": k, "preset": config.preset, "seed": config.seed}
+            samples, stats = generate_shard(dataclasses.replace(config, device=device), k, model)
+            attrs = {"config_hash": chash, "shard": k, "preset": config.preset, "seed": config.seed, **stats}
             write_label_shard(path, samples, first_sample=first, attrs=attrs)
             made += 1
         seconds = time.perf_counter() - t0
@@ -213,6 +239,7 @@ def generate(config: GenerateConfig) -> dict | None:
                     "samples": count,
                     "bytes": os.path.getsize(_shard_path(out, k)),
                     "sha256": file_sha256(_shard_path(out, k)),
+                    "grid_outside": _shard_attr(_shard_path(out, k), "grid_outside"),
                 }
                 for k, first, count in plan
             ],
