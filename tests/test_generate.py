@@ -15,7 +15,7 @@ import torch
 
 from torchhand.atomic import PAUSE_ENV
 from torchhand.cli import main
-from torchhand.data.dataset import LabelDataset
+from torchhand.data.dataset import LabelDataset, collate_padded
 from torchhand.errors import TorchhandError
 from torchhand.generate import GenerateConfig, config_hash, shard_plan
 
@@ -143,3 +143,30 @@ def test_prior_poses_do_not_interpenetrate_and_uniform_ones_do(tmp_path):
     u = torch.stack([uniform[i]["pose"] for i in range(10)])
     assert (overlap(model, p) <= 0.002 + 1e-6).all()
     assert not torch.equal(p, u)
+
+
+def test_multiview_labels_are_consistent(tmp_path):
+    from torchhand.observe.morphology import dilate
+
+    argv = ["generate", "--preset", "multiview", "--samples", "4", "--shard-size", "4", "--cameras", "4",
+            "--resolution", "96", "--voxel-size", "0.006", "--grid-size", "40", "--out", str(tmp_path)]  # fmt: skip
+    assert main(argv) == 0
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["shards"][0]["hull_outside"] == 0 and 0 <= m["shards"][0]["placement_rejection_rate"] <= 1
+    ds = LabelDataset(tmp_path)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, collate_fn=collate_padded)))
+    assert batch["silhouettes"].shape == (4, 4, 96, 96) and batch["keypoints_2d"].shape == (4, 4, 21, 2)
+    # 2D keypoints are the projections of the 3D ones with the stored cameras
+    x = (batch["T_cam_world"][:, :, None, :3, :3] @ batch["keypoints"][:, None, :, :, None]).squeeze(-1)
+    x = x + batch["T_cam_world"][:, :, None, :3, 3]
+    uv = (batch["K"][:, :, None] @ x[..., None]).squeeze(-1)
+    torch.testing.assert_close(batch["keypoints_2d"], uv[..., :2] / uv[..., 2:], atol=1e-3, rtol=1e-5)
+    # every hand was placed inside every image; keypoints flagged in-image lie in the (dilated) silhouettes
+    assert batch["in_image"].all()
+    sd = dilate(batch["silhouettes"], 2)
+    u = batch["keypoints_2d"].round().long().clamp(0, 95)
+    b, c = torch.arange(4)[:, None, None], torch.arange(4)[None, :, None]
+    assert sd[b, c, u[..., 1], u[..., 0]].float().mean() >= 0.98
+    # the hull holds the filled voxels (>= 99% of the grid cells)
+    held = (batch["grid"] & batch["hull_grid"]).flatten(1).sum(1) / batch["grid"].flatten(1).sum(1)
+    assert (held >= 0.99).all(), held

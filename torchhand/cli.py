@@ -429,7 +429,9 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- generate
 def _add_generate(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["voxels"], default="voxels", help="what each sample holds")
+    p.add_argument("--preset", choices=["voxels", "multiview"], default="voxels", help="what each sample holds")
+    p.add_argument("--cameras", type=int, default=8, help="multiview: cameras per rig")
+    p.add_argument("--resolution", type=int, default=256, help="multiview: image height = width in pixels")
     p.add_argument("--samples", type=int, default=1000)
     p.add_argument("--shard-size", type=int, default=256, help="samples per shard file")
     p.add_argument("--seed", type=int, default=0)
@@ -456,7 +458,7 @@ def _run_generate(args: argparse.Namespace) -> int:
     cfg = GenerateConfig(
         preset=args.preset, samples=args.samples, shard_size=args.shard_size, seed=args.seed, out=args.out,
         device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, poses=args.poses, hands=args.hands,
-        shards=shards,
+        cameras=args.cameras, resolution=args.resolution, shards=shards,
         progress=True,
     )  # fmt: skip
     manifest = generate(cfg)

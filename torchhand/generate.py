@@ -13,9 +13,14 @@ config, versions, per-shard sample ranges, sizes and SHA-256 checksums), written
   after all ranks are done. ``shards=`` serves the job arrays of a cluster scheduler (each job a list of shards;
   a final run without ``shards`` completes nothing and writes the manifest).
 
-Presets: ``voxels`` (filled-solid voxels with segment labels as points + mask and as a ``grid_size^3`` occupancy
-grid in a hand-centred cube, the pose, keypoints, the hand's shape vector and side), poses from the pose prior,
-one random hand per shard.
+Presets:
+
+- ``voxels``: filled-solid voxels with segment labels as points + mask and as a ``grid_size^3`` occupancy grid in
+  a hand-centred cube, the pose, keypoints, the hand's shape vector and side;
+- ``multiview``: everything of ``voxels``, plus a random rig per shard: each sample's cameras, silhouettes, 2D
+  keypoints with their in-image flags, and the carved visual hull as points + mask and as a grid.
+
+Poses come from the pose prior, one random hand per shard.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ from torchhand.layout import PALM_R
 __all__ = ["GENERATE_FORMAT", "GenerateConfig", "shard_plan", "generate_shard", "generate", "config_hash"]
 
 GENERATE_FORMAT = "torchhand.generate"
-PRESETS = ("voxels",)
+PRESETS = ("voxels", "multiview")
 
 
 @dataclass
@@ -58,6 +63,9 @@ class GenerateConfig:
             orientation) or ``"uniform"`` (independent uniform joint angles, ``joint_margin`` rad inside their
             limits, uniform orientation).
         joint_margin: see ``poses``.
+        cameras, resolution: the ``multiview`` rig: one random rig per shard
+            (:func:`torchhand.observe.rigs.random_rig`) of ``cameras`` square images; each sample's palm is placed
+            so the whole hand lies inside every image (:func:`~torchhand.observe.rigs.place_in_view`).
         hands: ``"random"`` (one hand per shard from the published anthropometry,
             :func:`torchhand.hand.anthropometry.sample_shapes`, left or right at random) or ``"default"`` (the
             default right hand). Every sample stores its hand's ``shape`` vector and ``side``.
@@ -75,6 +83,8 @@ class GenerateConfig:
     grid_size: int = 64
     poses: str = "prior"
     hands: str = "random"
+    cameras: int = 8
+    resolution: int = 256
     joint_margin: float = 0.05
     shards: list[int] | None = None
     progress: bool = False
@@ -86,7 +96,7 @@ class GenerateConfig:
             raise TorchhandError(f"hands: expected 'random' or 'default', got {self.hands!r}")
         if self.preset not in PRESETS:
             raise TorchhandError(f"preset: expected one of {list(PRESETS)}, got {self.preset!r}")
-        for name in ("samples", "shard_size", "grid_size"):
+        for name in ("samples", "shard_size", "grid_size", "cameras", "resolution"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise TorchhandError(f"{name}: expected an int >= 1, got {v!r}")
@@ -125,12 +135,13 @@ def shard_plan(config: GenerateConfig) -> list[tuple[int, int, int]]:
     ]
 
 
-def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str, torch.Tensor], dict[str, int]]:
+def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str, torch.Tensor], dict]:
     """The samples of shard ``k`` as CPU tensors (the label names of :data:`torchhand.data.labels.LABEL_KEYS`), and
     counts about them: ``grid_outside``, the voxels that fell outside their occupancy cubes (0 unless the cube is
     too small for the hand). ``model`` (the default hand on the device) saves building it for every shard."""
     from torchhand.hand.model import HandModel
-    from torchhand.observe.samples import voxel_samples
+    from torchhand.observe.rigs import place_in_view, random_rig
+    from torchhand.observe.samples import multiview_samples, voxel_samples
 
     plan = shard_plan(config)
     if not 0 <= k < len(plan):
@@ -150,8 +161,19 @@ def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str
     else:
         poses = model.random_pose(count, generator=g, margin=config.joint_margin).cpu()
         poses[:, PALM_R] = uniform_rotations(count, g).to(poses.dtype)
-    out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
-    stats = {"grid_outside": int(out.pop("grid_outside").sum())}
+    stats = {}
+    if config.preset == "multiview":
+        rig = random_rig(config.cameras, (config.resolution, config.resolution), generator=g, dtype=model.dtype)
+        placed = place_in_view(model, poses.to(dev), rig, min_views=config.cameras, generator=g)
+        if not bool(placed.accepted.all()):
+            missing = int((~placed.accepted).sum())
+            raise TorchhandError(f"shard {k}: {missing} samples could not be placed inside all {config.cameras} images")
+        stats["placement_rejection_rate"] = float(placed.rejection_rate)
+        out = multiview_samples(model, placed.poses, rig.to(device=dev), config.voxel_size, config.grid_size)
+        stats["hull_outside"] = int(out.pop("hull_outside").sum())
+    else:
+        out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
+    stats["grid_outside"] = int(out.pop("grid_outside").sum())
     out["shape"] = (HandShape() if shape is None else shape).to_vector().expand(count, -1)
     return {name: v.cpu() for name, v in out.items()}, stats
 
@@ -239,7 +261,10 @@ def generate(config: GenerateConfig) -> dict | None:
                     "samples": count,
                     "bytes": os.path.getsize(_shard_path(out, k)),
                     "sha256": file_sha256(_shard_path(out, k)),
-                    "grid_outside": _shard_attr(_shard_path(out, k), "grid_outside"),
+                    **{
+                        a: _shard_attr(_shard_path(out, k), a)
+                        for a in ("grid_outside", "hull_outside", "placement_rejection_rate")
+                    },
                 }
                 for k, first, count in plan
             ],

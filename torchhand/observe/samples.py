@@ -13,9 +13,10 @@ import torch
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS
-from torchhand.observe.simulate import SimulationConfig, simulate_voxels
+from torchhand.observe.cameras import Cameras
+from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
 
-__all__ = ["hand_centred_origin", "occupancy_grid", "project_keypoints", "voxel_samples"]
+__all__ = ["hand_centred_origin", "occupancy_grid", "project_keypoints", "voxel_samples", "multiview_samples"]
 
 
 def hand_centred_origin(points: torch.Tensor, mask: torch.Tensor, grid_size: int, voxel_size: float) -> torch.Tensor:
@@ -121,3 +122,42 @@ def voxel_samples(
         "side": torch.full((B,), int(model.side == "left"), dtype=torch.long, device=poses.device),
         "grid_outside": outside,
     }
+
+
+def multiview_samples(
+    model: HandModel,
+    poses: torch.Tensor,
+    cameras: Cameras,
+    voxel_size: float = 0.003,
+    grid_size: int = 64,
+    config: SimulationConfig | None = None,
+) -> dict[str, torch.Tensor]:
+    """The ``multiview`` labels of a batch of poses ``(B, 27)`` of one hand seen by one rig: everything of
+    :func:`voxel_samples`, plus ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)``
+    (with the silhouette noise of ``config``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the
+    visual hull carved from the silhouettes (1-pixel dilation, all cameras) as ``hull_points (B, M, 3)``,
+    ``hull_mask`` and ``hull_grid`` (in the same cube as ``grid``); ``hull_outside (B,)`` counts the hull voxels
+    the cube missed. The hand should lie wholly inside every image (see
+    :func:`torchhand.observe.rigs.place_in_view`): a camera that does not see part of it carves that part away.
+    """
+    out = voxel_samples(model, poses, voxel_size, grid_size, config)
+    cams = cameras.to(device=poses.device, dtype=poses.dtype)
+    sil = render_sequence(model, poses, cams, config)
+    hull, hull_mask, _ = visual_hull(sil, cams, voxel_size, None, 1)
+    hull_grid, hull_outside = occupancy_grid(hull, hull_mask, out["grid_origin"], voxel_size, grid_size)
+    B = poses.shape[0]
+    K = cams.K.expand(B, -1, -1, -1)
+    T = cams.T_cam_world.expand(B, -1, -1, -1)
+    uv, in_image = project_keypoints(out["keypoints"], K, T, cams.image_size)
+    out.update(
+        K=K,
+        T_cam_world=T,
+        silhouettes=sil,
+        keypoints_2d=uv,
+        in_image=in_image,
+        hull_points=hull.to(poses.dtype),
+        hull_mask=hull_mask,
+        hull_grid=hull_grid,
+        hull_outside=hull_outside,
+    )
+    return out
