@@ -170,3 +170,39 @@ def test_multiview_labels_are_consistent(tmp_path):
     # the hull holds the filled voxels (>= 99% of the grid cells)
     held = (batch["grid"] & batch["hull_grid"]).flatten(1).sum(1) / batch["grid"].flatten(1).sum(1)
     assert (held >= 0.99).all(), held
+
+
+def test_per_sample_noise_and_config_file(tmp_path, capsys):
+    cfg = tmp_path / "gen.json"
+    cfg.write_text(json.dumps({"samples": 6, "shard_size": 6, "voxel_size": 0.006, "grid_size": 32,
+                               "jitter": [0.0, 0.002], "outliers": [0.05, 0.2], "wrist": 1.0}))  # fmt: skip
+    assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "a")]) == 0
+    m = json.loads((tmp_path / "a" / "manifest.json").read_text())
+    assert m["config"]["jitter"] == [0.0, 0.002] and m["config"]["wrist"] == 1.0
+    s = LabelDataset(tmp_path / "a", keys=("points", "labels"))
+    clutter = []
+    for i in range(6):
+        item = s[i]
+        pts, lab = item["points"][item["mask"]], item["labels"][item["mask"]]
+        clutter.append(float((lab == -1).float().mean()))  # forearm and clutter voxels
+        off = (pts[lab >= 0] / 0.006 - torch.round(pts[lab >= 0] / 0.006)).abs().max()
+        assert off > 1e-3  # jittered off the lattice
+    assert len({round(c, 4) for c in clutter}) == 6  # each sample its own outlier fraction
+    # a flag on the command line overrides the file; the same file gives the same bytes
+    assert main(["generate", "--config", str(cfg), "--samples", "3", "--out", str(tmp_path / "b")]) == 0
+    assert json.loads((tmp_path / "b" / "manifest.json").read_text())["samples"] == 3
+    assert main(["generate", "--config", str(cfg), "--out", str(tmp_path / "c")]) == 0
+    assert checksums(tmp_path / "c") == checksums(tmp_path / "a")
+    capsys.readouterr()
+    bad = tmp_path / "bad.json"
+    for text in ("{not json", json.dumps({"nope": 1}), json.dumps({"jitter": [0.002, 0.001]})):
+        bad.write_text(text)
+        assert main(["generate", "--config", str(bad), "--out", str(tmp_path / "d")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and "JSON" in err[0] and "nope" in err[1] and "jitter" in err[2]
+    assert not (tmp_path / "d").exists() or not any((tmp_path / "d").iterdir())
+
+
+def test_wrist_is_only_for_voxels():
+    with pytest.raises(TorchhandError, match="wrist"):
+        GenerateConfig(preset="multiview", wrist=0.5)

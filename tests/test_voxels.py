@@ -515,3 +515,21 @@ def test_rejects_mismatched_inputs():
         pad_stack([torch.zeros(2, 3), torch.zeros(2, 2)])
     with pytest.raises(ShapeError, match="tensor 1"):
         pad_stack([torch.zeros(2, 3), torch.zeros(2)])
+
+
+def test_jitter_and_outliers_take_one_value_per_frame():
+    from torchhand.observe.voxels import add_outliers, jitter
+
+    pts = torch.zeros(3, 100, 3, dtype=torch.float64)
+    mask = torch.ones(3, 100, dtype=torch.bool)
+    lab = torch.zeros(3, 100, dtype=torch.long)
+    g = torch.Generator().manual_seed(0)
+    p, _, _ = jitter(pts, mask, lab, torch.tensor([0.0, 0.001, 0.01]), generator=g)
+    std = p.flatten(1).std(1)
+    assert std[0] == 0 and 0.0005 < std[1] < 0.002 and 0.005 < std[2] < 0.02
+    _, m, lab2 = add_outliers(pts + torch.rand(3, 100, 3, generator=g), mask, lab, torch.tensor([0.0, 0.1, 0.5]))
+    assert (lab2 == -1).logical_and(m).sum(1).tolist() == [0, 10, 50]
+    with pytest.raises(TorchhandError):
+        jitter(pts, mask, lab, torch.tensor([0.0, -1.0, 0.0]))
+    with pytest.raises(ShapeError):
+        add_outliers(pts, mask, lab, torch.tensor([0.1, 0.2]))

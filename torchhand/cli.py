@@ -429,38 +429,49 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- generate
 def _add_generate(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["voxels", "multiview"], default="voxels", help="what each sample holds")
-    p.add_argument("--cameras", type=int, default=8, help="multiview: cameras per rig")
-    p.add_argument("--resolution", type=int, default=256, help="multiview: image height = width in pixels")
-    p.add_argument("--samples", type=int, default=1000)
-    p.add_argument("--shard-size", type=int, default=256, help="samples per shard file")
-    p.add_argument("--seed", type=int, default=0)
+    # defaults are GenerateConfig's (or the --config file's); a flag given here overrides both
+    p.add_argument("--config", metavar="GEN.json", help="a JSON object of GenerateConfig fields")
+    p.add_argument("--preset", choices=["voxels", "multiview"], help="what each sample holds (default voxels)")
+    p.add_argument("--samples", type=int, help="number of samples (default 1000)")
+    p.add_argument("--shard-size", type=int, help="samples per shard file (default 256)")
+    p.add_argument("--seed", type=int)
     p.add_argument("--shards", metavar="K,K,...", help="only these shards (e.g. for the jobs of a job array)")
-    p.add_argument("--voxel-size", type=float, default=0.003)
-    p.add_argument("--grid-size", type=int, default=64, help="cells per side of the occupancy cube")
-    p.add_argument("--poses", choices=["prior", "uniform"], default="prior", help="the pose prior or uniform angles")
-    p.add_argument("--hands", choices=["random", "default"], default="random", help="a random hand per shard or ours")
+    p.add_argument("--voxel-size", type=float, help="metres (default 0.003)")
+    p.add_argument("--grid-size", type=int, help="cells per side of the occupancy cube (default 64)")
+    p.add_argument("--poses", choices=["prior", "uniform"], help="the pose prior (default) or uniform angles")
+    p.add_argument("--hands", choices=["random", "default"], help="a random hand per shard (default) or ours")
+    p.add_argument("--cameras", type=int, help="multiview: cameras per rig (default 8)")
+    p.add_argument("--resolution", type=int, help="multiview: image height = width in pixels (default 256)")
+    p.add_argument("--jitter", metavar="LO,HI", help="per-sample voxel jitter std range (m)")
+    p.add_argument("--outliers", metavar="LO,HI", help="per-sample clutter range (points per voxel)")
+    p.add_argument("--wrist", type=float, help="probability of a forearm blob (voxels preset)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the shards and manifest.json")
+
+
+def _numbers(text: str, flag: str, kind=float) -> list:
+    try:
+        return [kind(v) for v in text.split(",")]
+    except ValueError:
+        raise CliError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
 
 
 def _run_generate(args: argparse.Namespace) -> int:
     from torchhand.generate import GenerateConfig, generate
 
     check_device(args.device)
-    check_output(args.out, folder=True, what="--out")
-    shards = None
-    if args.shards:
-        try:
-            shards = [int(k) for k in args.shards.split(",")]
-        except ValueError:
-            raise CliError(f"--shards: expected comma-separated shard indices, got {args.shards!r}") from None
-    cfg = GenerateConfig(
-        preset=args.preset, samples=args.samples, shard_size=args.shard_size, seed=args.seed, out=args.out,
-        device=args.device, voxel_size=args.voxel_size, grid_size=args.grid_size, poses=args.poses, hands=args.hands,
-        cameras=args.cameras, resolution=args.resolution, shards=shards,
-        progress=True,
-    )  # fmt: skip
+    check_output(args.out, folder=True, what="--out", inputs=[args.config])
+    given = {
+        "preset": args.preset, "samples": args.samples, "shard_size": args.shard_size, "seed": args.seed,
+        "voxel_size": args.voxel_size, "grid_size": args.grid_size, "poses": args.poses, "hands": args.hands,
+        "cameras": args.cameras, "resolution": args.resolution, "wrist": args.wrist,
+        "shards": None if args.shards is None else _numbers(args.shards, "--shards", int),
+        "jitter": None if args.jitter is None else _numbers(args.jitter, "--jitter"),
+        "outliers": None if args.outliers is None else _numbers(args.outliers, "--outliers"),
+    }  # fmt: skip
+    given = {k: v for k, v in given.items() if v is not None}
+    run = {"out": args.out, "device": args.device, "progress": True}
+    cfg = GenerateConfig.from_json(args.config, **given, **run) if args.config else GenerateConfig(**given, **run)
     manifest = generate(cfg)
     if manifest is not None:
         total = sum(s["bytes"] for s in manifest["shards"])
@@ -468,8 +479,8 @@ def _run_generate(args: argparse.Namespace) -> int:
             f"wrote {args.out}/manifest.json: {manifest['samples']} samples in {len(manifest['shards'])} shards "
             f"({manifest['made_now']} made now), {total / manifest['samples'] / 1024:.1f} kB per sample"
         )
-    elif shards is not None:
-        print(f"wrote shards {shards} of {args.out} (the manifest comes with the last missing shard)")
+    else:
+        print(f"wrote shards {cfg.shards} of {args.out} (the manifest comes with the last missing shard)")
     return 0
 
 

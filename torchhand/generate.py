@@ -66,6 +66,9 @@ class GenerateConfig:
         cameras, resolution: the ``multiview`` rig: one random rig per shard
             (:func:`torchhand.observe.rigs.random_rig`) of ``cameras`` square images; each sample's palm is placed
             so the whole hand lies inside every image (:func:`~torchhand.observe.rigs.place_in_view`).
+        jitter, outliers: ranges ``(lo, hi)`` of per-sample voxel noise, each sample's value uniform in the range:
+            Gaussian jitter (m, std) and uniform clutter (points per voxel).
+        wrist: the probability that a sample's voxels hold a forearm blob (``voxels`` preset only).
         hands: ``"random"`` (one hand per shard from the published anthropometry,
             :func:`torchhand.hand.anthropometry.sample_shapes`, left or right at random) or ``"default"`` (the
             default right hand). Every sample stores its hand's ``shape`` vector and ``side``.
@@ -85,6 +88,9 @@ class GenerateConfig:
     hands: str = "random"
     cameras: int = 8
     resolution: int = 256
+    jitter: tuple[float, float] = (0.0, 0.0)
+    outliers: tuple[float, float] = (0.0, 0.0)
+    wrist: float = 0.0
     joint_margin: float = 0.05
     shards: list[int] | None = None
     progress: bool = False
@@ -92,6 +98,19 @@ class GenerateConfig:
     def __post_init__(self):
         if self.poses not in ("prior", "uniform"):
             raise TorchhandError(f"poses: expected 'prior' or 'uniform', got {self.poses!r}")
+        for name, hi in (("jitter", 0.01), ("outliers", 1.0)):
+            v = getattr(self, name)
+            try:
+                lo_v, hi_v = (float(x) for x in v)
+            except (TypeError, ValueError):
+                raise TorchhandError(f"{name}: expected a range [lo, hi], got {v!r}") from None
+            if not 0 <= lo_v <= hi_v <= hi:
+                raise TorchhandError(f"{name}: expected 0 <= lo <= hi <= {hi}, got {v!r}")
+            setattr(self, name, (lo_v, hi_v))
+        if not 0 <= self.wrist <= 1:
+            raise TorchhandError(f"wrist: expected a probability in [0, 1], got {self.wrist!r}")
+        if self.wrist > 0 and self.preset == "multiview":
+            raise TorchhandError("wrist: the multiview preset renders no forearm; use it with the voxels preset")
         if self.hands not in ("random", "default"):
             raise TorchhandError(f"hands: expected 'random' or 'default', got {self.hands!r}")
         if self.preset not in PRESETS:
@@ -111,6 +130,20 @@ class GenerateConfig:
             bad = [k for k in self.shards if not (isinstance(k, int) and 0 <= k < n)]
             if bad:
                 raise TorchhandError(f"shards: expected indices in [0, {n}), got {bad}")
+
+    @classmethod
+    def from_json(cls, path: str | os.PathLike, **overrides) -> GenerateConfig:
+        """A config from a JSON object of field names (``GEN.json``), with ``overrides`` on top."""
+        try:
+            with open(path) as f:
+                fields = json.load(f)
+        except (OSError, ValueError) as e:
+            raise TorchhandError(f"{path}: not a readable JSON config ({e})") from None
+        known = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(fields, dict) or set(fields) - known:
+            extra = sorted(set(fields) - known) if isinstance(fields, dict) else type(fields).__name__
+            raise TorchhandError(f"{path}: expected a JSON object of {sorted(known)}, got {extra}")
+        return cls(**{**fields, **overrides})
 
     @property
     def num_shards(self) -> int:
@@ -133,6 +166,18 @@ def shard_plan(config: GenerateConfig) -> list[tuple[int, int, int]]:
         (k, k * config.shard_size, min(config.shard_size, config.samples - k * config.shard_size))
         for k in range(config.num_shards)
     ]
+
+
+def _noise(config: GenerateConfig, count: int, g: torch.Generator, device) -> dict:
+    """The per-sample noise of a shard, drawn from its generator (nothing is drawn for a zero range)."""
+    noise: dict = {"generator": torch.Generator(device=device).manual_seed(int(torch.randint(2**62, (), generator=g)))}
+    for name in ("jitter", "outliers"):
+        lo, hi = getattr(config, name)
+        if hi > 0:
+            noise[name] = (lo + (hi - lo) * torch.rand(count, generator=g, dtype=torch.float64)).to(device)
+    if config.wrist > 0:
+        noise["wrist"] = (torch.rand(count, generator=g) < config.wrist).to(device)
+    return noise
 
 
 def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str, torch.Tensor], dict]:
@@ -169,10 +214,11 @@ def generate_shard(config: GenerateConfig, k: int, model=None) -> tuple[dict[str
             missing = int((~placed.accepted).sum())
             raise TorchhandError(f"shard {k}: {missing} samples could not be placed inside all {config.cameras} images")
         stats["placement_rejection_rate"] = float(placed.rejection_rate)
-        out = multiview_samples(model, placed.poses, rig.to(device=dev), config.voxel_size, config.grid_size)
+        noise = _noise(config, count, g, dev)
+        out = multiview_samples(model, placed.poses, rig.to(device=dev), config.voxel_size, config.grid_size, **noise)
         stats["hull_outside"] = int(out.pop("hull_outside").sum())
     else:
-        out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size)
+        out = voxel_samples(model, poses.to(dev), config.voxel_size, config.grid_size, **_noise(config, count, g, dev))
     stats["grid_outside"] = int(out.pop("grid_outside").sum())
     out["shape"] = (HandShape() if shape is None else shape).to_vector().expand(count, -1)
     return {name: v.cpu() for name, v in out.items()}, stats

@@ -13,10 +13,25 @@ import torch
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS
+from torchhand.observe import voxels
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
+from torchhand.observe.simulate import (
+    SimulationConfig,
+    render_sequence,
+    simulate_voxels,
+    solids,
+    visual_hull,
+    voxel_noise,
+)
 
-__all__ = ["hand_centred_origin", "occupancy_grid", "project_keypoints", "voxel_samples", "multiview_samples"]
+__all__ = [
+    "hand_centred_origin",
+    "occupancy_grid",
+    "project_keypoints",
+    "per_sample_noise",
+    "voxel_samples",
+    "multiview_samples",
+]
 
 
 def hand_centred_origin(points: torch.Tensor, mask: torch.Tensor, grid_size: int, voxel_size: float) -> torch.Tensor:
@@ -85,12 +100,33 @@ def project_keypoints(
     return uv, front & inside
 
 
+def per_sample_noise(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    labels: torch.Tensor,
+    jitter: torch.Tensor | None = None,
+    outliers: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Voxel noise with its own size per sample: Gaussian ``jitter (B,)`` (metres, std) on every voxel, then
+    ``outliers (B,)`` uniform clutter points per voxel (label -1), seeded by ``generator``."""
+    if jitter is not None:
+        points, mask, labels = voxels.jitter(points, mask, labels, jitter, generator=generator)
+    if outliers is not None:
+        points, mask, labels = voxels.add_outliers(points, mask, labels, outliers, generator=generator)
+    return points, mask, labels
+
+
 def voxel_samples(
     model: HandModel,
     poses: torch.Tensor,
     voxel_size: float = 0.003,
     grid_size: int = 64,
     config: SimulationConfig | None = None,
+    wrist: torch.Tensor | None = None,
+    jitter: torch.Tensor | None = None,
+    outliers: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
 ) -> dict[str, torch.Tensor]:
     """The ``voxels`` labels of a batch of poses ``(B, 27)`` of one hand, in one batched pass.
 
@@ -99,6 +135,10 @@ def voxel_samples(
     cube centred on each sample's voxels, ``grid_origin (B, 3)``, ``voxel_size (B,)``, ``pose``, ``keypoints
     (B, 21, 3)``, ``side (B,)``, and ``grid_outside (B,)``, the number of voxels the cube missed (0 unless the
     cube is too small for the hand).
+
+    Per-sample noise, drawn from ``generator``: ``wrist (B,)`` bool adds the forearm blob (label -1) to those
+    samples, ``jitter (B,)`` and ``outliers (B,)`` as in :func:`per_sample_noise`. The grid holds the noisy voxels
+    (clutter included), like the list.
     """
     check_tensor(poses, "B 27", "poses")
     if poses.shape[0] == 0:
@@ -106,7 +146,17 @@ def voxel_samples(
     config = config or SimulationConfig(voxel_size=voxel_size)
     if config.voxel_size != voxel_size:
         raise TorchhandError(f"config.voxel_size {config.voxel_size} differs from voxel_size {voxel_size}")
-    points, mask, labels = simulate_voxels(model, poses, config)
+    if wrist is None:
+        points, mask, labels = simulate_voxels(model, poses, config)
+    else:
+        check_shape(wrist, (poses.shape[0],), "wrist")
+        start, end, radius, cyl_labels = solids(model, poses, wrist=True)
+        valid = torch.ones(start.shape[:2], dtype=torch.bool, device=poses.device)
+        valid[:, -1] = wrist.to(device=poses.device, dtype=torch.bool)  # the forearm is the last cylinder
+        points, mask, labels = voxels.fill_cylinders(start, end, radius, cyl_labels, voxel_size, valid=valid)
+        g = torch.Generator(device=poses.device).manual_seed(config.seed)
+        points, mask, labels = voxel_noise(points, mask, labels, config, g)
+    points, mask, labels = per_sample_noise(points, mask, labels, jitter, outliers, generator)
     origin = hand_centred_origin(points, mask, grid_size, voxel_size)
     grid, outside = occupancy_grid(points, mask, origin, voxel_size, grid_size)
     B = poses.shape[0]
@@ -131,16 +181,19 @@ def multiview_samples(
     voxel_size: float = 0.003,
     grid_size: int = 64,
     config: SimulationConfig | None = None,
+    **noise,
 ) -> dict[str, torch.Tensor]:
-    """The ``multiview`` labels of a batch of poses ``(B, 27)`` of one hand seen by one rig: everything of
-    :func:`voxel_samples`, plus ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)``
-    (with the silhouette noise of ``config``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the
-    visual hull carved from the silhouettes (1-pixel dilation, all cameras) as ``hull_points (B, M, 3)``,
-    ``hull_mask`` and ``hull_grid`` (in the same cube as ``grid``); ``hull_outside (B,)`` counts the hull voxels
-    the cube missed. The hand should lie wholly inside every image (see
-    :func:`torchhand.observe.rigs.place_in_view`): a camera that does not see part of it carves that part away.
+    """The ``multiview`` labels of a batch of poses ``(B, 27)`` of one hand seen by one rig.
+
+    Everything of :func:`voxel_samples` (``noise``: its per-sample noise arguments, on the voxels only), plus
+    ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)`` (with the silhouette noise of
+    ``config``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the visual hull carved from the
+    silhouettes (1-pixel dilation, all cameras) as ``hull_points (B, M, 3)``, ``hull_mask`` and ``hull_grid`` (in
+    the same cube as ``grid``); ``hull_outside (B,)`` counts the hull voxels the cube missed. The hand should lie
+    wholly inside every image (see :func:`torchhand.observe.rigs.place_in_view`): a camera that does not see part
+    of it carves that part away.
     """
-    out = voxel_samples(model, poses, voxel_size, grid_size, config)
+    out = voxel_samples(model, poses, voxel_size, grid_size, config, **noise)
     cams = cameras.to(device=poses.device, dtype=poses.dtype)
     sil = render_sequence(model, poses, cams, config)
     hull, hull_mask, _ = visual_hull(sil, cams, voxel_size, None, 1)

@@ -326,10 +326,11 @@ def jitter(
     points: torch.Tensor,
     mask: torch.Tensor,
     labels: torch.Tensor,
-    sigma: float,
+    sigma: float | torch.Tensor,
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Add isotropic Gaussian noise of standard deviation ``sigma`` (metres) to every valid voxel.
+    """Add isotropic Gaussian noise of standard deviation ``sigma`` (metres; a number, or one per frame ``(B,)``)
+    to every valid voxel.
 
     Args:
         points: ``(B, N, 3)`` voxel positions.
@@ -341,8 +342,13 @@ def jitter(
     Returns:
         ``(points, mask, labels)`` repacked; padded entries stay zero.
     """
-    _check_voxel_set(points, mask, labels)
-    if not sigma >= 0:
+    B, _ = _check_voxel_set(points, mask, labels)
+    if isinstance(sigma, torch.Tensor):
+        check_shape(sigma, f"{B}", "sigma")
+        if not bool((sigma >= 0).all()):
+            raise TorchhandError(f"sigma: expected non-negative values, got minimum {float(sigma.min())}")
+        sigma = sigma.to(points).reshape(B, 1, 1)
+    elif not sigma >= 0:
         raise TorchhandError(f"sigma: expected a non-negative number, got {sigma}")
     noise = _random("normal", tuple(points.shape), generator, points)
     points = points + sigma * noise * mask.unsqueeze(-1)
@@ -353,7 +359,7 @@ def add_outliers(
     points: torch.Tensor,
     mask: torch.Tensor,
     labels: torch.Tensor,
-    fraction: float,
+    fraction: float | torch.Tensor,
     box: tuple[torch.Tensor, torch.Tensor] | None = None,
     margin: float = 0.01,
     generator: torch.Generator | None = None,
@@ -368,7 +374,7 @@ def add_outliers(
         points: ``(B, N, 3)`` voxel positions.
         mask: ``(B, N)`` bool.
         labels: ``(B, N)`` integer labels.
-        fraction: number of outliers per voxel, non-negative.
+        fraction: number of outliers per voxel, non-negative: a number, or one per frame ``(B,)``.
         box: optional ``(lo, hi)``, each ``(3,)`` or ``(B, 3)``: corners of the clutter box in metres.
         margin: growth of the default box, in metres.
         generator: seeds the clutter positions.
@@ -377,7 +383,12 @@ def add_outliers(
         ``(points, mask, labels)`` with ``N' = max(n + round(fraction * n))`` entries, valid first.
     """
     B, _ = _check_voxel_set(points, mask, labels)
-    if not fraction >= 0:
+    if isinstance(fraction, torch.Tensor):
+        check_shape(fraction, f"{B}", "fraction")
+        if not bool((fraction >= 0).all()):
+            raise TorchhandError(f"fraction: expected non-negative values, got minimum {float(fraction.min())}")
+        fraction = fraction.to(device=points.device, dtype=torch.float64)
+    elif not fraction >= 0:
         raise TorchhandError(f"fraction: expected a non-negative number, got {fraction}")
     points, mask, labels = _repack(points, mask, labels)
     n = mask.sum(1)
