@@ -139,3 +139,25 @@ def test_label_dataset_follows_the_manifest_and_refuses_overlaps(shards, tmp_pat
         LabelDataset(other)
     with pytest.raises(FileFormatError, match="no label shards"):
         LabelDataset(tmp_path_factory.mktemp("empty"))
+
+
+def test_lattice_points_are_stored_as_index_differences_and_read_back_exactly(tmp_path):
+    from torchhand import HandModel
+    from torchhand.observe.samples import voxel_samples
+
+    model = HandModel()
+    poses = model.random_pose(3, generator=torch.Generator().manual_seed(1), margin=0.1)
+    s = voxel_samples(model, poses, 0.004, 32)
+    s.pop("grid_outside")
+    write_label_shard(tmp_path / "lattice.h5", s)
+    with h5py.File(tmp_path / "lattice.h5") as f:
+        assert f["points"].dtype == np.int16 and f["points"].attrs["lattice"] == pytest.approx(0.004)
+    back = read_label_shard(tmp_path / "lattice.h5")
+    assert torch.equal(back["points"], s["points"])  # bit for bit
+    one = LabelDataset(tmp_path / "lattice.h5", keys=("points",))[2]  # random access reads one sample
+    assert torch.equal(one["points"], s["points"][2])
+    s["points"] = s["points"] + 1e-4 * s["mask"][..., None]  # off the lattice: stored as float32
+    write_label_shard(tmp_path / "float.h5", s)
+    with h5py.File(tmp_path / "float.h5") as f:
+        assert f["points"].dtype == np.float32
+    assert torch.equal(read_label_shard(tmp_path / "float.h5")["points"], s["points"])

@@ -6,7 +6,10 @@ settings, its seed). Every dataset has the samples first, ``(S, ...)``, one samp
 The datasets a shard may hold are those of :data:`LABEL_KEYS` (any subset; ``mask`` with ``points``,
 ``hull_mask`` with ``hull_points``). Boolean datasets are stored bit-packed along their last axis
 (``numpy.packbits``, uint8, with the unpacked length in the dataset's attribute ``bits``): a 64^3 occupancy grid
-takes 32 kB before compression instead of 262 kB.
+takes 32 kB before compression instead of 262 kB. Voxel centres that are exact float32 multiples of the shard's
+(single) voxel size, as noise-free voxels of a fixed grid are, are stored as the int16 differences of those
+multiples along the voxel list (attribute ``lattice``, the step) and read back bit for bit; any other points as
+float32.
 
 Writes go through :func:`torchhand.atomic.atomic_path` (a shard is either complete or absent); reads check the
 format, the version, every dataset's shape against :data:`LABEL_KEYS` and the values (finite floats, labels
@@ -67,6 +70,8 @@ LABEL_KEYS: dict[str, tuple[tuple, str]] = {
     "hull_grid": (("G", "G", "G"), "bool"),
 }
 _RESERVED = ("format", "version", "first_sample", "num_samples")
+#: point labels stored as int16 multiples of the shard's voxel size when that loses nothing (noise-free voxels)
+LATTICE_KEYS = ("points", "hull_points")
 _NEEDS = {
     "points": "mask",
     "mask": "points",
@@ -85,6 +90,7 @@ class LabelShardInfo:
     first_sample: int
     keys: tuple[str, ...]
     bits: dict[str, int] = field(default_factory=dict)
+    lattice: dict[str, float] = field(default_factory=dict)
     attrs: dict[str, Any] = field(default_factory=dict)
 
 
@@ -121,6 +127,18 @@ def _check_samples(where: str, samples: Mapping[str, Any]) -> tuple[dict[str, np
     return data, sizes["S"]
 
 
+def _lattice_step(arr: np.ndarray, step: float) -> np.ndarray | None:
+    """``arr`` as int16 multiples of ``step`` when float32 ``index * step`` gives back every value bit for bit
+    (voxel centres of a fixed grid, without noise), else None."""
+    f32 = arr.astype(np.float32)
+    idx = np.rint(f32.astype(np.float64) / step)
+    if not (np.abs(idx) <= np.iinfo(np.int16).max).all():
+        return None
+    idx = idx.astype(np.int16)
+    back = (torch.from_numpy(idx).to(torch.float32) * step).numpy()
+    return idx if np.array_equal(back, f32) else None
+
+
 def write_label_shard(
     path: str | os.PathLike, samples: Mapping[str, Any], first_sample: int = 0, attrs: dict | None = None
 ) -> None:
@@ -133,6 +151,8 @@ def write_label_shard(
     """
     where = os.fspath(path)
     data, S = _check_samples(where, samples)
+    vs = data.get("voxel_size")
+    lattice = float(vs.flat[0]) if vs is not None and vs.size and np.all(vs == vs.flat[0]) and vs.flat[0] > 0 else None
     if isinstance(first_sample, bool) or int(first_sample) != first_sample or first_sample < 0:
         raise FileFormatError(f"{where}: first_sample: expected an int >= 0, got {first_sample!r}")
     extra = hdf5.check_attrs(where, dict(attrs or {}), _RESERVED)
@@ -152,6 +172,14 @@ def write_label_shard(
                 hdf5.create_dataset(f, k, arr, per_frame=True)
             elif kind == "int":
                 hdf5.create_dataset(f, k, arr.astype(np.int8), per_frame=True)
+            elif k in LATTICE_KEYS and lattice is not None and (step := _lattice_step(arr, lattice)) is not None:
+                # differences along the voxel list: mostly (0, 0, 1) in grid order, so they compress far better
+                delta = np.diff(step.astype(np.int32), axis=1, prepend=0)
+                if np.abs(delta).max(initial=0) <= np.iinfo(np.int16).max:
+                    ds = hdf5.create_dataset(f, k, delta.astype(np.int16), per_frame=True)
+                    ds.attrs["lattice"] = float(lattice)
+                else:
+                    hdf5.create_dataset(f, k, arr.astype(np.float32), per_frame=True)
             else:
                 hdf5.create_dataset(f, k, arr.astype(np.float32), per_frame=True)
 
@@ -164,7 +192,7 @@ def inspect_label_shard(where: str, f: h5py.File) -> LabelShardInfo:
     for name, v in (("num_samples", S), ("first_sample", first)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise FileFormatError(f"{where}: root attribute {name!r}: expected an int >= 0, got {v!r}")
-    keys, bits = [], {}
+    keys, bits, lattice = [], {}, {}
     sizes: dict[str, int] = {"S": S}
     for k in f:
         if k not in LABEL_KEYS:
@@ -178,8 +206,13 @@ def inspect_label_shard(where: str, f: h5py.File) -> LabelShardInfo:
                 raise FileFormatError(f"{where}: /{k}: packed bits do not match its 'bits' attribute {n}")
             bits[k] = n
             shape = (*shape[:-1], n)
+        if k in LATTICE_KEYS and "lattice" in ds.attrs:
+            step = float(ds.attrs["lattice"])
+            if ds.dtype != np.int16 or not step > 0:
+                raise FileFormatError(f"{where}: /{k}: lattice storage needs int16 indices and a step > 0")
+            lattice[k] = step
         want = {"float": "f", "int": "i", "bool": "b"}[kind]
-        if k not in bits and ds.dtype.kind != want:
+        if k not in bits and k not in lattice and ds.dtype.kind != want:
             raise FileFormatError(f"{where}: /{k}: expected {kind} values, got dtype {ds.dtype}")
         check_shape(shape, ("S", *spec), f"{where}: /{k}", error=FileFormatError, sizes=sizes)
         keys.append(k)
@@ -187,13 +220,16 @@ def inspect_label_shard(where: str, f: h5py.File) -> LabelShardInfo:
         if k in keys and other not in keys:
             raise FileFormatError(f"{where}: /{k} needs /{other}")
     attrs = {k: hdf5.attr_value(v) for k, v in f.attrs.items() if k not in _RESERVED}
-    return LabelShardInfo(S, first, tuple(keys), bits, attrs)
+    return LabelShardInfo(S, first, tuple(keys), bits, lattice, attrs)
 
 
 def _read(where: str, f: h5py.File, info: LabelShardInfo, key: str, sel: Any) -> torch.Tensor:
     arr = f[key][sel]
     if key in info.bits:
         arr = np.unpackbits(arr, axis=-1, count=info.bits[key]).astype(bool)
+    if key in info.lattice:  # differences of int16 grid indices: the float32 values written, bit for bit
+        idx = np.cumsum(arr.astype(np.int32), axis=-2)
+        return torch.from_numpy(np.ascontiguousarray(idx)).to(torch.float32) * info.lattice[key]
     if arr.dtype.kind == "f" and arr.size and not np.isfinite(arr).all():
         raise FileFormatError(f"{where}: /{key}: expected finite values, got NaN or inf")
     if key == "labels" and arr.size and (arr.min() < -1 or arr.max() > 15):
