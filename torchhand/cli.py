@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 
@@ -479,7 +480,7 @@ def _run_generate(args: argparse.Namespace) -> int:
             f"wrote {args.out}/manifest.json: {manifest['samples']} samples in {len(manifest['shards'])} shards "
             f"({manifest['made_now']} made now), {total / manifest['samples'] / 1024:.1f} kB per sample"
         )
-    else:
+    elif cfg.shards is not None and int(os.environ.get("RANK", "0") or 0) == 0:
         print(f"wrote shards {cfg.shards} of {args.out} (the manifest comes with the last missing shard)")
     return 0
 
