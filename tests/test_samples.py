@@ -65,3 +65,21 @@ def test_project_keypoints_matches_the_cameras(model32):
     behind[0] = -10 * behind[0] + rig.centers()[0]  # far behind camera 0's position
     _, f2 = project_keypoints(behind, K, T, rig.image_size)
     assert f2.shape == (B, 3, 21)
+
+
+def test_per_frame_hull_grids_carve_the_same_hulls(model32):
+    from torchhand.observe.simulate import render_sequence, visual_hull
+
+    rig = default_rig(4, resolution=64)
+    poses = motions.wave(model32, 50)[:2].clone()
+    poses[1, :3] += torch.tensor([0.03, 0.0, 0.0])  # two hands apart
+    sil = render_sequence(model32, poses, rig)
+    shared, smask, grid = visual_hull(sil, rig, 0.006)
+    own, omask, none = visual_hull(sil, rig, 0.006, shared_grid=False)
+    assert grid is not None and none is None
+    for t in range(2):  # the same volume, on each frame's own lattice
+        n_shared, n_own = int(smask[t].sum()), int(omask[t].sum())
+        assert abs(n_shared - n_own) <= 0.1 * n_shared
+        c_shared = shared[t][smask[t]].mean(0)
+        c_own = own[t][omask[t]].mean(0)
+        assert (c_shared - c_own).norm() < 0.006

@@ -196,7 +196,7 @@ def multiview_samples(
     out = voxel_samples(model, poses, voxel_size, grid_size, config, **noise)
     cams = cameras.to(device=poses.device, dtype=poses.dtype)
     sil = render_sequence(model, poses, cams, config)
-    hull, hull_mask, _ = visual_hull(sil, cams, voxel_size, None, 1)
+    hull, hull_mask, _ = visual_hull(sil, cams, voxel_size, None, 1, shared_grid=False)  # samples lie apart
     hull_grid, hull_outside = occupancy_grid(hull, hull_mask, out["grid_origin"], voxel_size, grid_size)
     B = poses.shape[0]
     K = cams.K.expand(B, -1, -1, -1)

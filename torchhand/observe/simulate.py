@@ -237,18 +237,29 @@ def visual_hull(
     dilate: int = 1,
     chunk: int = 16,
     progress: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor, Grid]:
-    """Carve every frame of ``silhouettes (T, C, H, W)`` on one grid that covers all frames' hulls.
+    shared_grid: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, Grid | None]:
+    """Carve every frame of ``silhouettes (T, C, H, W)`` on one grid that covers all frames' hulls, or, with
+    ``shared_grid=False``, each frame on its own grid around its hull (far less carving when the frames' hands
+    are far apart, as in independent samples; the frames' voxels then lie on different lattices).
 
-    Returns ``points (T, N, 3)``, ``mask (T, N)`` and the grid.
+    Returns ``points (T, N, 3)``, ``mask (T, N)`` and the shared grid (None without one).
     """
     T = silhouettes.shape[0]
     lo, hi = None, None
+    frame_grids = []
     for t in range(T):
         g = Grid.from_silhouettes(silhouettes[t], cameras, voxel_size, min_cameras=min_cameras)
+        frame_grids.append(g)
         a, b = g.bounds()
         lo = a if lo is None else torch.minimum(lo, a)
         hi = b if hi is None else torch.maximum(hi, b)
+    if not shared_grid:
+        occs = [(carve(silhouettes[t : t + 1], cameras, g, min_cameras, dilate), g) for t, g in enumerate(frame_grids)]
+        found = [occupancy_to_points(occ, g) for occ, g in occs]
+        points = voxels.pad_stack([p[0] for p, _ in found], 0.0)
+        mask = voxels.pad_stack([m[0] for _, m in found], False)
+        return points.to(silhouettes.device), mask, None
     grid = Grid.from_box(lo, hi, voxel_size)
     pts, masks = [], []
     projections = ProjectionCache(1)  # one grid for the whole sequence: projected once
