@@ -3,6 +3,7 @@ import torch
 
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_R, PALM_T
+from torchhand.observe import voxels
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -30,6 +31,18 @@ def dtype(request):
 @pytest.fixture(scope="session")
 def model64():
     return HandModel(dtype=torch.float64)
+
+
+@pytest.fixture(scope="session")
+def model(model64):
+    """The float64 default hand of the estimator tests."""
+    return model64
+
+
+def fill_frames(model, pose, voxel_size=0.004):
+    """Filled-cylinder voxels ``(points, mask, labels)`` of ``pose (B, 27)``, without noise."""
+    s, e, r, seg = model.cylinders(pose)
+    return voxels.fill_cylinders(s, e, r, seg, voxel_size)
 
 
 @pytest.fixture(scope="session")

@@ -9,20 +9,9 @@ from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size, expected
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
-from torchhand.observe import voxels
 from torchhand.observe.simulate import SimulationConfig, simulate_voxels
 
-from .conftest import random_poses
-
-
-@pytest.fixture(scope="module")
-def model():
-    return HandModel(dtype=torch.float64)
-
-
-def _frames(model, pose, voxel_size=0.004):
-    s, e, r, seg = model.cylinders(pose)
-    return voxels.fill_cylinders(s, e, r, seg, voxel_size)
+from .conftest import fill_frames, random_poses
 
 
 # ---------------------------------------------------------------- sparse frames (item 4)
@@ -30,7 +19,7 @@ def test_sparse_frame_keeps_its_start_and_is_flagged(model):
     """A frame of one voxel (or a few dozen) is ``sparse``: it keeps its start and is not converged (before, one
     voxel moved the pose 4 cm and reported convergence); full, half-dropped and empty frames are not sparse."""
     truth = model.clamp(random_poses(model, 4, seed=2, rot=0.3, trans=0.02))
-    pts, mask, _ = _frames(model, truth, 0.003)
+    pts, mask, _ = fill_frames(model, truth, 0.003)
     g = torch.Generator().manual_seed(0)
     mask[1] &= torch.rand(mask[1].shape, generator=g, dtype=torch.float64) < 0.5  # half the voxels dropped
     keep = mask[2].nonzero()[:1, 0]
@@ -75,7 +64,7 @@ def test_sparse_threshold_against_the_simulations():
 
 def test_track_sparse_frame_keeps_the_previous_pose(model):
     truth = model.clamp(random_poses(model, 3, seed=4, rot=0.2, trans=0.01))
-    pts, mask, _ = _frames(model, truth, 0.003)
+    pts, mask, _ = fill_frames(model, truth, 0.003)
     mask[1, 1:] = False  # frame 1: one voxel
     scattered = mask[2].nonzero()[::100, 0]
     mask[2] = False
@@ -131,7 +120,7 @@ def test_track_without_frames(model):
 # ---------------------------------------------------------------- mixed dtypes (item 6)
 def test_ecm_mixed_dtypes_are_a_dtype_error(model, model32):
     truth = model.clamp(random_poses(model, 1, seed=6, rot=0.2, trans=0.01))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     # float64 points, float32 model (an untyped RuntimeError before)
     with pytest.raises(DTypeError, match=r"points: expected torch.float32 like the model, got torch.float64"):
         ecm(model32, pts, mask, truth.float())
@@ -152,7 +141,7 @@ def test_track_mixed_dtypes(model, model32):
     """Points must have the model's dtype (a DTypeError names both); the start (pose or keypoints) is cast to it,
     as documented."""
     truth = model.clamp(random_poses(model, 2, seed=6, rot=0.2, trans=0.01))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     with pytest.raises(DTypeError, match=r"points: expected torch.float32 like the model, got torch.float64"):
         track(model32, pts[None], mask[None], truth[:1].float())
     with pytest.raises(DTypeError, match=r"points: expected torch.float64 like the model, got torch.float32"):
@@ -169,7 +158,7 @@ def test_track_mixed_dtypes(model, model32):
 @pytest.mark.gpu
 def test_device_mismatch_stays_a_device_error(model):
     truth = model.clamp(random_poses(model, 1, seed=6, rot=0.2, trans=0.01))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     with pytest.raises(DeviceError):
         ecm(model, pts.cuda(), mask.cuda(), truth.cuda())
     with pytest.raises(DeviceError):
@@ -181,7 +170,7 @@ def test_device_mismatch_stays_a_device_error(model):
 # ---------------------------------------------------------------- far from the origin (item 9)
 def test_voxel_size_far_from_the_origin(model32):
     """The spacing estimate at 100 m equals the one at the origin in float32 (10x too large before: 31 mm)."""
-    pts, mask, _ = _frames(model32, model32.rest_pose(1), 0.003)
+    pts, mask, _ = fill_frames(model32, model32.rest_pose(1), 0.003)
     at_origin = estimate_voxel_size(pts, mask)
     for shift in (1.0, 5.0, 100.0, -100.0):
         far = estimate_voxel_size(pts + torch.tensor([shift, 0.3 * shift, 0.0]), mask)

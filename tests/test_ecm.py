@@ -9,17 +9,7 @@ from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_JOINTS, NUM_SEGMENTS, P
 from torchhand.observe import voxels
 from torchhand.solver import SOLVER_DAMPING, lm_update
 
-from .conftest import random_poses
-
-
-@pytest.fixture(scope="module")
-def model():
-    return HandModel(dtype=torch.float64)
-
-
-def _frames(model, pose, voxel_size=0.004):
-    s, e, r, seg = model.cylinders(pose)
-    return voxels.fill_cylinders(s, e, r, seg, voxel_size)
+from .conftest import fill_frames, random_poses
 
 
 def _kp_err(model, a, b):
@@ -30,7 +20,7 @@ def _kp_err(model, a, b):
 def test_recovers_perturbed_pose(model, method):
     truth = random_poses(model, 3, seed=21, rot=0.5, trans=0.05)
     truth = model.clamp(truth)
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     g = torch.Generator().manual_seed(0)
     init = truth.clone()
     init[:, JOINTS] += 0.15 * torch.randn(3, NUM_JOINTS, generator=g, dtype=torch.float64)
@@ -50,7 +40,7 @@ def test_exact_never_lowers_the_log_posterior(model, monkeypatch):
     negated cost of its Levenberg-Marquardt state: recorded at every iteration, the accepted value never falls,
     an accepted trial's value is the trial's, and a trial that would lower it is rejected."""
     truth = model.clamp(random_poses(model, 4, seed=3, rot=0.3, trans=0.02))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     g = torch.Generator().manual_seed(0)
     init = truth.clone()
     init[:, JOINTS] += 0.3 * torch.randn(4, NUM_JOINTS, generator=g, dtype=torch.float64)
@@ -76,7 +66,7 @@ def test_exact_never_lowers_the_log_posterior(model, monkeypatch):
 
 def test_batched_equals_singles(model):
     truth = model.clamp(random_poses(model, 3, seed=5, rot=0.3, trans=0.02))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     init = model.clamp(truth + 0.05)
     est, _, info = ecm(model, pts, mask, init)
     for i in range(3):
@@ -88,7 +78,7 @@ def test_batched_equals_singles(model):
 
 def test_empty_frame_and_hidden_segment(model):
     truth = model.clamp(random_poses(model, 2, seed=8, rot=0.3, trans=0.02))
-    pts, mask, labels = _frames(model, truth)
+    pts, mask, labels = fill_frames(model, truth)
     mask[0] = False  # frame 0 is empty
     mask[1] &= labels[1] != 6  # frame 1 has no voxels of the index distal segment
     init = model.clamp(truth + 0.02)
@@ -106,7 +96,7 @@ def test_empty_frame_and_hidden_segment(model):
 def test_outlier_component_helps():
     model = HandModel(dtype=torch.float64)
     truth = model.clamp(random_poses(model, 2, seed=13, rot=0.3, trans=0.02))
-    pts, mask, labels = _frames(model, truth)
+    pts, mask, labels = fill_frames(model, truth)
     g = torch.Generator().manual_seed(1)
     pts, mask, labels = voxels.add_outliers(pts, mask, labels, 0.15, generator=g)
     errs = {}
@@ -131,7 +121,7 @@ def test_wide_basin_converges_from_far_starts(model):
     """From joint angles 0.5 rad (one sigma) off, the coarse-to-fine stages (WIDE_BASIN) find every frame
     where the single stage loses some."""
     truth = model.clamp(random_poses(model, 8, seed=21, rot=0.5, trans=0.05))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     g = torch.Generator().manual_seed(0)
     init = truth.clone()
     init[:, JOINTS] += 0.5 * torch.randn(8, NUM_JOINTS, generator=g, dtype=torch.float64)
@@ -150,7 +140,7 @@ def test_exact_loop_damping_changes_little(model):
     """The exact loop's fit hardly depends on its damping range (see torchhand.solver.ECM_DAMPING): with the
     solver's policy it lands within a micrometre of the same poses."""
     truth = model.clamp(random_poses(model, 3, seed=21, rot=0.5, trans=0.05))
-    pts, mask, _ = _frames(model, truth)
+    pts, mask, _ = fill_frames(model, truth)
     g = torch.Generator().manual_seed(0)
     init = truth.clone()
     init[:, JOINTS] += 0.15 * torch.randn(3, NUM_JOINTS, generator=g, dtype=torch.float64)
@@ -164,7 +154,7 @@ def test_exact_loop_damping_changes_little(model):
 @pytest.mark.parametrize("density", ["occupied", "box"])
 def test_outlier_cap_bounds_the_outlier_weight(model, density):
     truth = model.clamp(random_poses(model, 2, seed=13, rot=0.3, trans=0.02))
-    pts, mask, labels = _frames(model, truth)
+    pts, mask, labels = fill_frames(model, truth)
     g = torch.Generator().manual_seed(1)
     pts, mask, labels = voxels.add_outliers(pts, mask, labels, 0.5, generator=g)
     _, _, free = ecm(model, pts, mask, truth, config=ECMConfig(outlier_density=density))

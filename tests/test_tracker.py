@@ -7,17 +7,8 @@ from torchhand.estimate.tracker import predict_constant_velocity, track
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, NUM_JOINTS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
-from torchhand.observe import voxels
 
-
-@pytest.fixture(scope="module")
-def model():
-    return HandModel(dtype=torch.float64)
-
-
-def _frames(model, pose, voxel_size=0.004):
-    s, e, r, seg = model.cylinders(pose)
-    return voxels.fill_cylinders(s, e, r, seg, voxel_size)
+from .conftest import fill_frames
 
 
 def _constant_velocity_poses(model, n=4, seed=0):
@@ -74,7 +65,7 @@ def test_predict_constant_velocity_keeps_joint_limits(model):
 
 def test_track_short_sequences_padded(model):
     gt = motions.wave(model, 50)[:10]
-    pts, mask, _ = _frames(model, gt)
+    pts, mask, _ = fill_frames(model, gt)
     # two sequences: the second is the first shifted, with its last two frames missing (padding)
     pts2 = torch.stack([pts, pts + 0.01])
     mask2 = torch.stack([mask, mask.clone()])
@@ -93,7 +84,7 @@ def test_track_short_sequences_padded(model):
 
 def test_track_from_keypoints(model):
     gt = motions.wave(model, 50)[:4]
-    pts, mask, _ = _frames(model, gt)
+    pts, mask, _ = fill_frames(model, gt)
     res = track(model, pts[None], mask[None], init_keypoints=model.keypoints(gt[:1]), velocity=True)
     assert (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean() < 0.002
     with pytest.raises(ValueError):
@@ -105,7 +96,7 @@ def test_track_from_keypoints(model):
 def test_wave_end_to_end(method):
     model = HandModel()
     gt = motions.wave(model, 50)
-    pts, mask, _ = _frames(model, gt, 0.003)
+    pts, mask, _ = fill_frames(model, gt, 0.003)
     # each method with its protocol: the paper's warm start (previous estimate) for the paper's M-step
     cfg = ECMConfig(method=method)
     res = track(model, pts[None], mask[None], init_pose=gt[:1], config=cfg, velocity=method == "exact")
