@@ -228,28 +228,20 @@ def _shard_path(out: Path, k: int) -> Path:
     return out / f"shard_{k:05d}.h5"
 
 
-def _complete(path: Path, chash: str, count: int) -> bool:
-    """Whether ``path`` is a readable shard of this config with ``count`` samples."""
+def _complete(path: Path, chash: str, count: int) -> dict | None:
+    """The attributes of ``path`` when it is a readable shard of this config with ``count`` samples, else None."""
     from torchhand.data import hdf5
     from torchhand.data.labels import inspect_label_shard
     from torchhand.errors import FileFormatError
 
     if not path.exists():
-        return False
+        return None
     try:
         with hdf5.open_file(path) as f:
             info = inspect_label_shard(str(path), f)
     except (FileFormatError, OSError):
-        return False
-    return info.attrs.get("config_hash") == chash and info.num_samples == count
-
-
-def _shard_attr(path: Path, name: str):
-    from torchhand.data import hdf5
-    from torchhand.data.labels import inspect_label_shard
-
-    with hdf5.open_file(path) as f:
-        return inspect_label_shard(str(path), f).attrs.get(name)
+        return None
+    return info.attrs if info.attrs.get("config_hash") == chash and info.num_samples == count else None
 
 
 def generate(config: GenerateConfig) -> dict | None:
@@ -275,7 +267,7 @@ def generate(config: GenerateConfig) -> dict | None:
         made, t0 = 0, time.perf_counter()
         for k, first, count in tqdm(mine, desc="shards", unit="shard", disable=not config.progress):
             path = _shard_path(out, k)
-            if _complete(path, chash, count):
+            if _complete(path, chash, count) is not None:
                 continue
             samples, stats = generate_shard(dataclasses.replace(config, device=device), k, model)
             attrs = {"config_hash": chash, "shard": k, "preset": config.preset, "seed": config.seed, **stats}
@@ -285,7 +277,8 @@ def generate(config: GenerateConfig) -> dict | None:
         counts = distributed.all_gather(place, (made, seconds))
         if place.rank != 0:
             return None
-        if not all(_complete(_shard_path(out, k), chash, count) for k, _, count in plan):
+        attrs = [_complete(_shard_path(out, k), chash, count) for k, _, count in plan]  # one read per shard
+        if any(a is None for a in attrs):
             return None
         from torchhand import __version__
 
@@ -307,12 +300,9 @@ def generate(config: GenerateConfig) -> dict | None:
                     "samples": count,
                     "bytes": os.path.getsize(_shard_path(out, k)),
                     "sha256": file_sha256(_shard_path(out, k)),
-                    **{
-                        a: _shard_attr(_shard_path(out, k), a)
-                        for a in ("grid_outside", "hull_outside", "placement_rejection_rate")
-                    },
+                    **{a: shard_attrs.get(a) for a in ("grid_outside", "hull_outside", "placement_rejection_rate")},
                 }
-                for k, first, count in plan
+                for (k, first, count), shard_attrs in zip(plan, attrs)
             ],
         }
         atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")

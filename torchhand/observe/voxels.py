@@ -41,6 +41,7 @@ from torchhand.errors import (
 
 __all__ = [
     "pad_stack",
+    "masked_bounds",
     "fill_cylinders",
     "jitter",
     "add_outliers",
@@ -355,6 +356,15 @@ def jitter(
     return _repack(points, mask, labels)
 
 
+def masked_bounds(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-frame bounding box ``(lo (B, 3), hi (B, 3))`` of the valid points of ``points (B, N, 3)``; a frame
+    without valid points gets ``lo = +max``, ``hi = -max`` of the dtype (an empty box)."""
+    big = torch.finfo(points.dtype).max
+    lo = torch.where(mask.unsqueeze(-1), points, big).amin(1)
+    hi = torch.where(mask.unsqueeze(-1), points, -big).amax(1)
+    return lo, hi
+
+
 def add_outliers(
     points: torch.Tensor,
     mask: torch.Tensor,
@@ -394,9 +404,8 @@ def add_outliers(
     n = mask.sum(1)
     m = torch.floor(n.to(torch.float64) * fraction + 0.5).long()
     if box is None:
-        big = torch.finfo(points.dtype).max
-        lo = torch.where(mask.unsqueeze(-1), points, big).amin(1) - margin
-        hi = torch.where(mask.unsqueeze(-1), points, -big).amax(1) + margin
+        lo, hi = masked_bounds(points, mask)
+        lo, hi = lo - margin, hi + margin
         m = torch.where(n > 0, m, 0)
     else:
         lo, hi = box
