@@ -19,9 +19,7 @@ from torchhand.observe.simulate import (
     SimulationConfig,
     render_sequence,
     simulate_voxels,
-    solids,
     visual_hull,
-    voxel_noise,
 )
 
 __all__ = [
@@ -40,9 +38,7 @@ def hand_centred_origin(points: torch.Tensor, mask: torch.Tensor, grid_size: int
     cell centre). A sample without voxels gets a cube centred at the origin."""
     check_tensor(points, "B N 3", "points")
     check_shape(mask, tuple(points.shape[:-1]), "mask")
-    big = torch.finfo(points.dtype).max
-    lo = torch.where(mask[..., None], points, big).amin(1)
-    hi = torch.where(mask[..., None], points, -big).amax(1)
+    lo, hi = voxels.masked_bounds(points, mask)
     centre = torch.where(mask.any(1, keepdim=True), 0.5 * (lo + hi), torch.zeros_like(lo))
     anchor = torch.where(mask.any(1, keepdim=True), lo, torch.zeros_like(lo))  # a voxel centre, when there is one
     half = (grid_size - 1) / 2
@@ -146,16 +142,7 @@ def voxel_samples(
     config = config or SimulationConfig(voxel_size=voxel_size)
     if config.voxel_size != voxel_size:
         raise TorchhandError(f"config.voxel_size {config.voxel_size} differs from voxel_size {voxel_size}")
-    if wrist is None:
-        points, mask, labels = simulate_voxels(model, poses, config)
-    else:
-        check_shape(wrist, (poses.shape[0],), "wrist")
-        start, end, radius, cyl_labels = solids(model, poses, wrist=True)
-        valid = torch.ones(start.shape[:2], dtype=torch.bool, device=poses.device)
-        valid[:, -1] = wrist.to(device=poses.device, dtype=torch.bool)  # the forearm is the last cylinder
-        points, mask, labels = voxels.fill_cylinders(start, end, radius, cyl_labels, voxel_size, valid=valid)
-        g = torch.Generator(device=poses.device).manual_seed(config.seed)
-        points, mask, labels = voxel_noise(points, mask, labels, config, g)
+    points, mask, labels = simulate_voxels(model, poses, config, wrist)
     points, mask, labels = per_sample_noise(points, mask, labels, jitter, outliers, generator)
     origin = hand_centred_origin(points, mask, grid_size, voxel_size)
     grid, outside = occupancy_grid(points, mask, origin, voxel_size, grid_size)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from tqdm.auto import tqdm
 
-from torchhand.errors import TorchhandError, TorchhandWarning
+from torchhand.errors import TorchhandError, TorchhandWarning, check_shape
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
 from torchhand.observe import morphology, render, voxels
@@ -135,15 +135,27 @@ def solids(model: HandModel, poses: torch.Tensor, wrist: bool = False):
     return start, end, radius, labels
 
 
-def simulate_voxels(model: HandModel, poses: torch.Tensor, config: SimulationConfig | None = None):
+def simulate_voxels(
+    model: HandModel, poses: torch.Tensor, config: SimulationConfig | None = None, wrist: torch.Tensor | None = None
+):
     """Filled-cylinder voxels of ``poses (T, 27)`` with the configured noise.
+
+    ``wrist (T,)`` bool, when given, says per frame whether the forearm blob is there (instead of
+    ``config.wrist`` for all frames).
 
     Returns ``points (T, N, 3)``, ``mask (T, N)``, ``labels (T, N)`` (segment index, -1 for wrist and clutter).
     """
     config = config or SimulationConfig()
     g = torch.Generator(device=poses.device).manual_seed(config.seed)
-    start, end, radius, labels = solids(model, poses, config.wrist)
-    pts, mask, lab = voxels.fill_cylinders(start, end, radius, labels, config.voxel_size)
+    valid = None
+    if wrist is None:
+        start, end, radius, labels = solids(model, poses, config.wrist)
+    else:
+        check_shape(wrist, (poses.shape[0],), "wrist")
+        start, end, radius, labels = solids(model, poses, wrist=True)
+        valid = torch.ones(start.shape[:2], dtype=torch.bool, device=poses.device)
+        valid[:, -1] = wrist.to(device=poses.device, dtype=torch.bool)  # the forearm is the last cylinder
+    pts, mask, lab = voxels.fill_cylinders(start, end, radius, labels, config.voxel_size, valid=valid)
     return voxel_noise(pts, mask, lab, config, g)
 
 
