@@ -13,11 +13,12 @@ CHECKS = {
     "api": (r"mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
     "files": (r"carved: mean keypoint error ([0-9.]+) mm", 10.0),  # mm, a 4-camera hull of 96 px images
     "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
+    "labels": (r"keypoint label error ([0-9.e+-]+) m", 1e-5),  # m, stored keypoints against the stored hand
 }
 
 
 def test_readme_has_examples():
-    assert {"api", "files", "model"} <= EXAMPLES.keys()
+    assert {"api", "files", "model", "labels"} <= EXAMPLES.keys()
 
 
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
