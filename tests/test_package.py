@@ -21,10 +21,11 @@ ALLOWED = {
     "hand": {"foundation", "hand"},
     "observe": {"foundation", "hand", "observe"},
     "estimate": {"foundation", "hand", "estimate"},
+    "nn": {"foundation", "hand", "estimate", "nn"},
     "data": {"foundation", "hand", "observe", "estimate", "data"},
-    "eval": {"foundation", "hand", "observe", "estimate", "data", "eval", "bench", "apps"},
-    "apps": {"foundation", "hand", "observe", "estimate", "data", "eval", "bench", "apps"},
-    "bench": {"foundation", "hand", "observe", "estimate", "data", "eval", "bench", "apps"},
+    "eval": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
+    "apps": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
+    "bench": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
 }
 
 
@@ -45,7 +46,7 @@ def _part(module: str) -> str:
     first = parts[1]
     if first in FOUNDATION:
         return "foundation"
-    if first in ("hand", "observe", "estimate", "data", "eval", "bench"):
+    if first in ("hand", "observe", "estimate", "nn", "data", "eval", "bench"):
         return first
     return "apps"  # cli, demo, viz, pipeline, __main__
 
