@@ -1,0 +1,235 @@
+"""The differentiable self-supervised loss: the observed-data negative log-likelihood of voxels under the hand.
+
+The model is the estimator's (:mod:`torchhand.estimate.mixture`, :func:`torchhand.estimate.ecm.ecm`): the 16
+segment Gaussians of the posed hand plus a uniform outlier component, mixed with weights ``w (B, K)``,
+
+``nll = - sum_n mask_n log( sum_k w_k N(x_n; mu_k, Sigma_k + v I) + w_out u )``
+
+with ``u`` the outlier density (uniform over the voxels' bounding box grown by 1 cm, or over the occupied volume)
+and ``v`` an optional isotropic extra variance. It is written with out-of-place operations only (``logsumexp``
+over the components), so autograd gives first and second derivatives with respect to the pose, the points and
+the hand's shape (the model's segment means and covariances, learnable with ``HandModel(learnable_shape=True)``):
+``torch.autograd.gradcheck`` and ``gradgradcheck`` pass in float64 (``tests/test_nn_loss.py``).
+
+Shapes: B frames (any leading dims ``...``), N voxels (padded, ``mask (..., N)``), K = 16 components (17 with the
+outlier component).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
+from torchhand.estimate.ecm import estimate_voxel_size, initial_log_weights
+from torchhand.estimate.mixture import log_gaussians_kn, outlier_log_density, voxel_features
+from torchhand.hand.model import HandModel
+from torchhand.layout import NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS
+
+__all__ = ["mixture_nll", "mixture_loglik", "segment_precisions", "MixtureLoss", "OUTLIER_DENSITIES"]
+
+#: the outlier component's densities: over the voxels' bounding box, or over the occupied volume
+OUTLIER_DENSITIES = ("box", "occupied")
+_REDUCTIONS = ("none", "mean", "sum")
+
+
+def segment_precisions(
+    model: HandModel, rotations: torch.Tensor, extra_variance: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Precisions ``(B, 16, 3, 3)`` and log-determinants ``(B, 16)`` of the posed segments' covariances.
+
+    ``Sigma_k = R_k (C_k + v I) R_k^T`` for the segment rotations ``rotations (B, 16, 3, 3)`` and the model's local
+    covariances ``C_k`` (``model.segment_covariances_local``), so ``P_k = R_k (C_k + v I)^-1 R_k^T``; the inverse
+    and the log-determinant come from a Cholesky factor of the 16 local ``3 x 3`` matrices (differentiable in the
+    model's shape, twice). The same Gaussians as the estimator's (which builds them from the eigen-decomposition).
+    """
+    C = model.segment_covariances_local.to(rotations.dtype)
+    C = C + extra_variance * torch.eye(3, dtype=C.dtype, device=C.device)
+    L = torch.linalg.cholesky(C)
+    C_inv = torch.cholesky_inverse(L)
+    logdet = 2 * torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+    P = rotations @ C_inv @ rotations.transpose(-1, -2)
+    return P, logdet.expand(rotations.shape[0], -1)
+
+
+def _outlier_log(points, mask, outlier_density, voxel_size):
+    box = outlier_log_density(points, mask)
+    if outlier_density == "box":
+        return box
+    if voxel_size is None:  # a property of the data, not a function to differentiate
+        voxel_size = estimate_voxel_size(points.detach(), mask)
+    n = mask.sum(-1).clamp(min=1).to(points.dtype)
+    vs = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device)
+    return torch.maximum(box, -torch.log(n * vs**3))
+
+
+def _check(model, pose, points, mask, log_weights):
+    if not isinstance(model, HandModel):
+        raise TorchhandError(f"model: expected a HandModel, got {type(model).__name__}")
+    check_tensor(pose, f"... {NUM_PARAMS}", "pose")
+    check_tensor(points, "... N 3", "points")
+    lead_pose, lead_pts = pose.shape[:-1], points.shape[:-2]
+    if lead_pose != lead_pts:
+        raise ShapeError(f"points: expected leading dims {tuple(lead_pose)} like pose, got {tuple(lead_pts)}")
+    if not isinstance(mask, torch.Tensor) or mask.shape != points.shape[:-1]:
+        got = tuple(mask.shape) if isinstance(mask, torch.Tensor) else type(mask).__name__
+        raise ShapeError(f"mask: expected shape {tuple(points.shape[:-1])} matching points, got {got}")
+    if mask.dtype != torch.bool:
+        raise DTypeError(f"mask: expected a bool tensor, got {mask.dtype}")
+    check_same_device(pose, points, mask, model.lower, names=("pose", "points", "mask", "model"))
+    if log_weights is not None:
+        check_tensor(log_weights, "... K", "log_weights")
+        if log_weights.shape[:-1] != lead_pose or log_weights.shape[-1] not in (NUM_SEGMENTS, NUM_COMPONENTS):
+            raise ShapeError(
+                f"log_weights: expected shape {(*lead_pose, NUM_COMPONENTS)} (or {NUM_SEGMENTS} components without "
+                f"outliers), got {tuple(log_weights.shape)}"
+            )
+        check_same_device(log_weights, model.lower, names=("log_weights", "model"))
+
+
+def _to_model_dtype(model, name, x):
+    """Inputs in the model's dtype; under autocast a lower-precision input (a network's bfloat16 / float16
+    output) is cast up, since the loss runs in the model's dtype."""
+    if x.dtype == model.dtype:
+        return x
+    if torch.is_autocast_enabled(x.device.type) and x.dtype in (torch.bfloat16, torch.float16):
+        return x.to(model.dtype)
+    raise DTypeError(
+        f"{name}: expected {model.dtype} like the model, got {x.dtype} "
+        f"(convert one side: model.to({x.dtype}) or {name}.to({model.dtype}))"
+    )
+
+
+def mixture_loglik(
+    model: HandModel,
+    pose: torch.Tensor,
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    outliers: bool = True,
+    outlier_weight: float = 0.05,
+    outlier_density: str = "box",
+    voxel_size: float | torch.Tensor | None = None,
+    extra_variance: float = 0.0,
+    centre: bool = True,
+) -> torch.Tensor:
+    """Per-voxel log-likelihoods ``(..., N)`` (0 on padding) of ``points`` under the hand at ``pose``.
+
+    The arguments are those of :func:`mixture_nll`; ``mixture_nll = -mixture_loglik(...).sum(-1)``.
+    """
+    _check(model, pose, points, mask, log_weights)
+    if outlier_density not in OUTLIER_DENSITIES:
+        raise TorchhandError(f"outlier_density: expected one of {OUTLIER_DENSITIES}, got {outlier_density!r}")
+    if not extra_variance >= 0:
+        raise TorchhandError(f"extra_variance: expected a variance >= 0 (m^2), got {extra_variance!r}")
+    K = NUM_COMPONENTS if outliers else NUM_SEGMENTS
+    if log_weights is not None and log_weights.shape[-1] != K:
+        raise ShapeError(f"log_weights: expected {K} components (outliers={outliers}), got {log_weights.shape[-1]}")
+    lead, N = pose.shape[:-1], points.shape[-2]
+    device_type = points.device.type
+    pose = _to_model_dtype(model, "pose", pose)
+    points = _to_model_dtype(model, "points", points)
+    if log_weights is not None:
+        log_weights = _to_model_dtype(model, "log_weights", log_weights)
+    with torch.autocast(device_type, enabled=False):
+        pose = pose.reshape(-1, NUM_PARAMS)
+        pts = points.reshape(-1, N, 3)
+        m = mask.reshape(-1, N)
+        B = pose.shape[0]
+        mf = m.to(pts.dtype)[..., None]
+        pts = pts * mf  # padding at the origin, whatever it held
+        st = model.state(pose, "none", check=False, analytical_grad=False)
+        means = st.means
+        if centre:  # centred on the voxels' centroid (float32 range); the value does not change
+            c = pts.sum(1) / mf.sum(1).clamp(min=1)
+            pts = (pts - c[:, None]) * mf
+            means = means - c[:, None]
+        P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], extra_variance)
+        if log_weights is None:
+            log_weights = initial_log_weights(model, B, outliers, outlier_weight)
+        else:
+            log_weights = log_weights.reshape(B, K)
+        logp = log_gaussians_kn(voxel_features(pts), means, P, logdet, log_weights[:, :NUM_SEGMENTS])  # (B, 16, N)
+        if outliers:
+            out = log_weights[:, NUM_SEGMENTS] + _outlier_log(pts, m, outlier_density, voxel_size)  # (B,)
+            logp = torch.cat([logp, out[:, None, None].expand(B, 1, N)], 1)
+        ll = torch.logsumexp(logp, 1)
+        ll = torch.where(m, ll, torch.zeros_like(ll))
+    return ll.reshape(*lead, N)
+
+
+def mixture_nll(
+    model: HandModel,
+    pose: torch.Tensor,
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    log_weights: torch.Tensor | None = None,
+    outliers: bool = True,
+    outlier_weight: float = 0.05,
+    outlier_density: str = "box",
+    voxel_size: float | torch.Tensor | None = None,
+    extra_variance: float = 0.0,
+    centre: bool = True,
+) -> torch.Tensor:
+    """Observed-data negative log-likelihood ``(...)`` of voxel frames under the hand at ``pose``.
+
+    Args:
+        model: the hand (its dtype is the computation's).
+        pose: ``(..., 27)`` poses.
+        points: ``(..., N, 3)`` voxel centres, mask: ``(..., N)`` bool (padding False; a frame without voxels has
+            loss 0).
+        log_weights: ``(..., K)`` log mixing weights, K = 17 with ``outliers`` (the outlier last), else 16
+            (default: the segments' volume shares and ``outlier_weight``, :func:`~torchhand.estimate.ecm.ecm`'s
+            start; pass ``ecm``'s returned weights to score its fit).
+        outliers: include the uniform outlier component.
+        outlier_density: ``"box"`` (uniform over the voxels' bounding box grown by 1 cm; differentiable in the
+            points) or ``"occupied"`` (at least ``1 / (N v^3)`` with the voxel edge ``voxel_size``, which when
+            None is estimated from the detached points, a constant of the data).
+        extra_variance: isotropic variance (m^2) added to every segment's covariance (the estimator's
+            coarse-to-fine blur; ``WIDE_BASIN`` values widen the loss's basin too).
+        centre: compute on points and means shifted by each frame's voxel centroid (the same value; the float32
+            quadratic forms stay accurate far from the origin).
+
+    Returns:
+        ``(...)`` the negative log-likelihood summed over the valid voxels, in the model's dtype. Differentiable
+        (twice) in ``pose``, ``points`` and the model's shape; no in-place operation on any tensor autograd
+        saves. Under ``torch.autocast`` it runs in the model's dtype (lower-precision inputs are cast up).
+
+    Raises:
+        ShapeError, DTypeError, DeviceError, NonFiniteError (value checks, :func:`torchhand.errors.value_checks`),
+        TorchhandError: bad options.
+    """
+    return -mixture_loglik(
+        model, pose, points, mask, log_weights, outliers, outlier_weight, outlier_density, voxel_size,
+        extra_variance, centre,
+    ).sum(-1)  # fmt: skip
+
+
+class MixtureLoss(nn.Module):
+    """:func:`mixture_nll` as a module: holds the hand (so ``.to()`` moves it) and the loss options.
+
+    ``MixtureLoss(model=None, reduction="mean", per_voxel=False, **options)``; ``forward(pose (..., 27),
+    points (..., N, 3), mask (..., N), log_weights=None)`` returns the loss reduced over the frames: ``"mean"``,
+    ``"sum"`` or ``"none"`` (``(...)``). With ``per_voxel`` each frame's loss is divided by its number of valid
+    voxels (frames of different sizes weigh alike). ``options`` are :func:`mixture_nll`'s keyword arguments.
+    """
+
+    def __init__(self, model: HandModel | None = None, reduction: str = "mean", per_voxel: bool = False, **options):
+        super().__init__()
+        if reduction not in _REDUCTIONS:
+            raise TorchhandError(f"reduction: expected one of {_REDUCTIONS}, got {reduction!r}")
+        self.model = HandModel() if model is None else model
+        self.reduction, self.per_voxel, self.options = reduction, per_voxel, dict(options)
+
+    def forward(
+        self, pose: torch.Tensor, points: torch.Tensor, mask: torch.Tensor, log_weights: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        loss = mixture_nll(self.model, pose, points, mask, log_weights, **self.options)
+        if self.per_voxel:
+            loss = loss / mask.sum(-1).clamp(min=1).to(loss.dtype)
+        if self.reduction == "mean":
+            return loss.mean()
+        return loss.sum() if self.reduction == "sum" else loss
+
+    def extra_repr(self) -> str:
+        return f"reduction={self.reduction!r}, per_voxel={self.per_voxel}, options={self.options}"
