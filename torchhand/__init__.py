@@ -33,6 +33,9 @@ _LAZY = {
     "ECMInfo": "torchhand.estimate.ecm",
     "WIDE_BASIN": "torchhand.estimate.ecm",
     "ecm": "torchhand.estimate.ecm",
+    "initialize": "torchhand.estimate.initialize",
+    "InitConfig": "torchhand.estimate.initialize",
+    "InitInfo": "torchhand.estimate.initialize",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
     "SolverInfo": "torchhand.solver",
@@ -42,6 +45,7 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+    from torchhand.estimate.initialize import InitConfig, InitInfo, initialize
     from torchhand.estimate.tracker import TrackResult, track
     from torchhand.hand.model import HandModel
     from torchhand.hand.shape import HandShape
@@ -56,6 +60,9 @@ __all__ = [
     "ecm",
     "track",
     "TrackResult",
+    "initialize",
+    "InitConfig",
+    "InitInfo",
     "HandShape",
     "PARAM_NAMES",
     "JOINT_NAMES",

@@ -1,7 +1,8 @@
 """The estimator: the mixture's E-step, the constrained M-steps, the ECM loop and the tracker.
 
 Works on tensors (``points (B, N, 3)`` + ``mask (B, N)``); knows nothing of cameras or files. The ECM function
-is ``torchhand.ecm`` (or ``torchhand.estimate.ecm.ecm``): here ``ecm`` names its module.
+is ``torchhand.ecm`` (or ``torchhand.estimate.ecm.ecm``): here ``ecm`` names its module; likewise
+``torchhand.initialize`` is ``torchhand.estimate.initialize.initialize``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ _LAZY = {
     "ECMConfig": "torchhand.estimate.ecm",
     "ECMInfo": "torchhand.estimate.ecm",
     "WIDE_BASIN": "torchhand.estimate.ecm",
+    "InitConfig": "torchhand.estimate.initialize",
+    "InitInfo": "torchhand.estimate.initialize",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
 }
@@ -21,6 +24,7 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo
+    from torchhand.estimate.initialize import InitConfig, InitInfo
     from torchhand.estimate.tracker import TrackResult, track
 
 __all__ = list(_LAZY)
