@@ -170,6 +170,30 @@ def test_multiview_labels_are_consistent(tmp_path):
     # the hull holds the filled voxels (>= 99% of the grid cells)
     held = (batch["grid"] & batch["hull_grid"]).flatten(1).sum(1) / batch["grid"].flatten(1).sum(1)
     assert (held >= 0.99).all(), held
+    # the hull lies on the voxels' lattice: a hull cell is a hull voxel
+    hull = batch["hull_points"][batch["hull_mask"]]
+    assert (hull / 0.006 - torch.round(hull / 0.006)).abs().max() < 1e-3
+    assert torch.equal(batch["hull_grid"].flatten(1).sum(1), batch["hull_mask"].sum(1))
+
+
+def test_multiview_silhouette_noise_per_sample(tmp_path):
+    from torchhand.generate import generate_shard
+
+    base = dict(preset="multiview", samples=6, shard_size=6, cameras=4, resolution=64, voxel_size=0.008,
+                grid_size=32, seed=5)  # fmt: skip
+    clean, _ = generate_shard(GenerateConfig(**base), 0)
+    noisy, _ = generate_shard(GenerateConfig(**base, flip=(0.001, 0.02), missing_camera=1.0, dilate=(0, 1)), 0)
+    assert torch.equal(clean["pose"], noisy["pose"])  # noise is drawn after the poses and the rig
+    blank = ~noisy["silhouettes"].flatten(2).any(-1)  # (S, C): one blank camera per sample
+    assert (blank.sum(1) == 1).all()
+    flipped = (noisy["silhouettes"] ^ clean["silhouettes"]).flatten(1).float().mean(1)
+    assert len({round(float(f), 5) for f in flipped}) == 6  # each sample its own noise
+    assert (noisy["hull_mask"].sum(1) > 0).all()  # carved from the cameras that are left
+    for bad in (dict(erode=(2, 1)), dict(flip=(0.0, 0.9)), dict(missing_camera=1.5), dict(dilate=(0.5, 1))):
+        with pytest.raises(TorchhandError):
+            GenerateConfig(**base, **bad)
+    with pytest.raises(TorchhandError, match="multiview"):
+        GenerateConfig(flip=(0.0, 0.01))
 
 
 def test_per_sample_noise_and_config_file(tmp_path, capsys):

@@ -446,6 +446,10 @@ def _add_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--jitter", metavar="LO,HI", help="per-sample voxel jitter std range (m)")
     p.add_argument("--outliers", metavar="LO,HI", help="per-sample clutter range (points per voxel)")
     p.add_argument("--wrist", type=float, help="probability of a forearm blob (voxels preset)")
+    p.add_argument("--erode", metavar="LO,HI", help="multiview: per-sample silhouette erosion range (pixels)")
+    p.add_argument("--dilate", metavar="LO,HI", help="multiview: per-sample silhouette dilation range (pixels)")
+    p.add_argument("--flip", metavar="LO,HI", help="multiview: per-sample range of the fraction of flipped pixels")
+    p.add_argument("--missing-camera", type=float, metavar="P", help="multiview: probability of a blank camera")
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", required=True, metavar="DIR", help="folder of the shards and manifest.json")
 
@@ -469,6 +473,10 @@ def _run_generate(args: argparse.Namespace) -> int:
         "shards": None if args.shards is None else _numbers(args.shards, "--shards", int),
         "jitter": None if args.jitter is None else _numbers(args.jitter, "--jitter"),
         "outliers": None if args.outliers is None else _numbers(args.outliers, "--outliers"),
+        "erode": None if args.erode is None else _numbers(args.erode, "--erode", int),
+        "dilate": None if args.dilate is None else _numbers(args.dilate, "--dilate", int),
+        "flip": None if args.flip is None else _numbers(args.flip, "--flip"),
+        "missing_camera": args.missing_camera,
     }  # fmt: skip
     given = {k: v for k, v in given.items() if v is not None}
     run = {"out": args.out, "device": args.device, "progress": True}

@@ -69,6 +69,11 @@ class GenerateConfig:
         jitter, outliers: ranges ``(lo, hi)`` of per-sample voxel noise, each sample's value uniform in the range:
             Gaussian jitter (m, std) and uniform clutter (points per voxel).
         wrist: the probability that a sample's voxels hold a forearm blob (``voxels`` preset only).
+        erode, dilate: ranges ``(lo, hi)`` of whole pixels by which a ``multiview`` sample's silhouettes are
+            eroded, then dilated (each sample's count uniform in the range, ends included).
+        flip: a range ``(lo, hi)`` of the fraction of a ``multiview`` sample's pixels flipped.
+        missing_camera: the probability that one camera of a ``multiview`` sample (uniform among its cameras)
+            is blank; its hull is then carved from the other cameras.
         hands: ``"random"`` (one hand per shard from the published anthropometry,
             :func:`torchhand.hand.anthropometry.sample_shapes`, left or right at random) or ``"default"`` (the
             default right hand). Every sample stores its hand's ``shape`` vector and ``side``.
@@ -91,6 +96,10 @@ class GenerateConfig:
     jitter: tuple[float, float] = (0.0, 0.0)
     outliers: tuple[float, float] = (0.0, 0.0)
     wrist: float = 0.0
+    erode: tuple[int, int] = (0, 0)
+    dilate: tuple[int, int] = (0, 0)
+    flip: tuple[float, float] = (0.0, 0.0)
+    missing_camera: float = 0.0
     joint_margin: float = 0.05
     shards: list[int] | None = None
     progress: bool = False
@@ -107,8 +116,30 @@ class GenerateConfig:
             if not 0 <= lo_v <= hi_v <= hi:
                 raise TorchhandError(f"{name}: expected 0 <= lo <= hi <= {hi}, got {v!r}")
             setattr(self, name, (lo_v, hi_v))
-        if not 0 <= self.wrist <= 1:
-            raise TorchhandError(f"wrist: expected a probability in [0, 1], got {self.wrist!r}")
+        for name in ("erode", "dilate"):
+            v = getattr(self, name)
+            try:
+                lo_v, hi_v = (int(x) for x in v)
+                whole = all(float(x) == int(x) for x in v)
+            except (TypeError, ValueError):
+                raise TorchhandError(f"{name}: expected a range [lo, hi] of whole pixels, got {v!r}") from None
+            if not whole or not 0 <= lo_v <= hi_v <= 8:
+                raise TorchhandError(f"{name}: expected whole pixels 0 <= lo <= hi <= 8, got {v!r}")
+            setattr(self, name, (lo_v, hi_v))
+        try:
+            lo_f, hi_f = (float(x) for x in self.flip)
+        except (TypeError, ValueError):
+            raise TorchhandError(f"flip: expected a range [lo, hi], got {self.flip!r}") from None
+        if not 0 <= lo_f <= hi_f <= 0.5:
+            raise TorchhandError(f"flip: expected 0 <= lo <= hi <= 0.5, got {self.flip!r}")
+        self.flip = (lo_f, hi_f)
+        for name in ("wrist", "missing_camera"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
+                raise TorchhandError(f"{name}: expected a probability in [0, 1], got {v!r}")
+        silhouette_noise = any(getattr(self, n)[1] > 0 for n in ("erode", "dilate", "flip")) or self.missing_camera
+        if silhouette_noise and self.preset != "multiview":
+            raise TorchhandError("erode, dilate, flip and missing_camera: silhouette noise needs the multiview preset")
         if self.wrist > 0 and self.preset == "multiview":
             raise TorchhandError("wrist: the multiview preset renders no forearm; use it with the voxels preset")
         if self.hands not in ("random", "default"):
@@ -177,6 +208,18 @@ def _noise(config: GenerateConfig, count: int, g: torch.Generator, device) -> di
             noise[name] = (lo + (hi - lo) * torch.rand(count, generator=g, dtype=torch.float64)).to(device)
     if config.wrist > 0:
         noise["wrist"] = (torch.rand(count, generator=g) < config.wrist).to(device)
+    for name in ("erode", "dilate"):
+        lo, hi = getattr(config, name)
+        if hi > 0:
+            noise[name] = torch.randint(lo, hi + 1, (count,), generator=g).to(device)
+    lo, hi = config.flip
+    if hi > 0:
+        noise["flip"] = (lo + (hi - lo) * torch.rand(count, generator=g, dtype=torch.float64)).to(device)
+    if config.missing_camera > 0:
+        which = torch.randint(config.cameras, (count,), generator=g)
+        noise["missing_camera"] = torch.where(torch.rand(count, generator=g) < config.missing_camera, which, -1).to(
+            device
+        )
     return noise
 
 

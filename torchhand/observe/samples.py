@@ -13,20 +13,19 @@ import torch
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS
-from torchhand.observe import voxels
+from torchhand.observe import morphology, voxels
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.simulate import (
-    SimulationConfig,
-    render_sequence,
-    simulate_voxels,
-    visual_hull,
-)
+from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels
+
+#: metres around a sample's voxels in which its visual hull is carved first (widened where the hull reaches it)
+HULL_MARGIN = 0.02
 
 __all__ = [
     "hand_centred_origin",
     "occupancy_grid",
     "project_keypoints",
     "per_sample_noise",
+    "silhouette_noise",
     "voxel_samples",
     "multiview_samples",
 ]
@@ -161,6 +160,45 @@ def voxel_samples(
     }
 
 
+def silhouette_noise(
+    sil: torch.Tensor,
+    erode: torch.Tensor | None = None,
+    dilate: torch.Tensor | None = None,
+    flip: torch.Tensor | None = None,
+    missing_camera: torch.Tensor | None = None,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Silhouette noise with its own size per sample on bool silhouettes ``(B, C, H, W)``, in this order: erosion
+    by ``erode (B,)`` pixels, dilation by ``dilate (B,)`` pixels (integer tensors), pixels flipped with
+    probability ``flip (B,)``, and camera ``missing_camera (B,)`` blanked (-1: none). Seeded by ``generator``."""
+    sizes = check_shape(sil, "B C H W", "silhouettes")
+    B, C = sizes["B"], sizes["C"]
+    if sil.dtype != torch.bool:
+        raise DTypeError(f"silhouettes: expected a bool tensor, got {sil.dtype}")
+    for name, v in (("erode", erode), ("dilate", dilate), ("flip", flip), ("missing_camera", missing_camera)):
+        if v is not None:
+            check_shape(v, (B,), name)
+    for name, v, op in (("erode", erode, morphology.erode), ("dilate", dilate, morphology.dilate)):
+        if v is None:
+            continue
+        if v.is_floating_point() or bool((v < 0).any()):
+            raise TorchhandError(f"{name}: expected integer pixel counts >= 0, got {v.tolist()}")
+        out = sil.clone()
+        for r in sorted(set(v.tolist()) - {0}):  # one filter per distinct radius
+            rows = torch.nonzero(v == r).flatten().to(sil.device)
+            out[rows] = op(sil[rows], int(r))
+        sil = out
+    if flip is not None:
+        noise = torch.rand(sil.shape, generator=generator, device=sil.device)
+        sil = sil ^ (noise < flip.to(sil.device, noise.dtype)[:, None, None, None])
+    if missing_camera is not None:
+        if bool(((missing_camera < -1) | (missing_camera >= C)).any()):
+            raise TorchhandError(f"missing_camera: expected -1 or a camera in [0, {C}), got {missing_camera.tolist()}")
+        blank = torch.arange(C, device=sil.device)[None] == missing_camera.to(sil.device)[:, None]  # (B, C)
+        sil = sil & ~blank[:, :, None, None]
+    return sil
+
+
 def multiview_samples(
     model: HandModel,
     poses: torch.Tensor,
@@ -168,26 +206,52 @@ def multiview_samples(
     voxel_size: float = 0.003,
     grid_size: int = 64,
     config: SimulationConfig | None = None,
+    erode: torch.Tensor | None = None,
+    dilate: torch.Tensor | None = None,
+    flip: torch.Tensor | None = None,
+    missing_camera: torch.Tensor | None = None,
+    hull_margin: float = HULL_MARGIN,
     **noise,
 ) -> dict[str, torch.Tensor]:
     """The ``multiview`` labels of a batch of poses ``(B, 27)`` of one hand seen by one rig.
 
     Everything of :func:`voxel_samples` (``noise``: its per-sample noise arguments, on the voxels only), plus
-    ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)`` (with the silhouette noise of
-    ``config``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the visual hull carved from the
-    silhouettes (1-pixel dilation, all cameras) as ``hull_points (B, M, 3)``, ``hull_mask`` and ``hull_grid`` (in
-    the same cube as ``grid``); ``hull_outside (B,)`` counts the hull voxels the cube missed. The hand should lie
-    wholly inside every image (see :func:`torchhand.observe.rigs.place_in_view`): a camera that does not see part
-    of it carves that part away.
+    ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)`` (with the per-sample noise of
+    :func:`silhouette_noise`: ``erode``, ``dilate``, ``flip``, ``missing_camera``, seeded by ``noise``'s
+    ``generator``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the visual hull carved from
+    the silhouettes (1-pixel dilation; all cameras, all but one for a sample with a missing camera) on the
+    voxels' lattice (:func:`torchhand.observe.octree.carve_lattice`, in the voxels' box widened by
+    ``hull_margin`` metres, widened again for a sample whose hull reaches the box) as ``hull_points (B, M, 3)``,
+    ``hull_mask`` and ``hull_grid`` (in the same cube as ``grid``, cell for voxel); ``hull_outside (B,)`` counts
+    the hull voxels the cube missed. The hand should lie wholly inside every image (see
+    :func:`torchhand.observe.rigs.place_in_view`): a camera that does not see part of it carves that part away.
     """
+    from torchhand.observe.octree import carve_lattice
+
     out = voxel_samples(model, poses, voxel_size, grid_size, config, **noise)
     cams = cameras.to(device=poses.device, dtype=poses.dtype)
     sil = render_sequence(model, poses, cams, config)
-    hull, hull_mask, _ = visual_hull(sil, cams, voxel_size, None, 1, shared_grid=False)  # samples lie apart
-    hull_grid, hull_outside = occupancy_grid(hull, hull_mask, out["grid_origin"], voxel_size, grid_size)
-    B = poses.shape[0]
+    sil = silhouette_noise(sil, erode, dilate, flip, missing_camera, noise.get("generator"))
+    B, C = poses.shape[0], cams.num_cameras
     K = cams.K.expand(B, -1, -1, -1)
     T = cams.T_cam_world.expand(B, -1, -1, -1)
+    need = torch.full((B,), C, dtype=torch.long, device=poses.device)
+    if missing_camera is not None:
+        need = need - (missing_camera.to(poses.device) >= 0).long()
+    solid = out["mask"] & (out["labels"] >= 0)  # the hand's own voxels, not clutter
+    lo, hi = voxels.masked_bounds(out["points"], solid)
+    hull, hull_mask, on_box = carve_lattice(sil, K, T, voxel_size, lo - hull_margin, hi + hull_margin, need, dilate=1)
+    for _ in range(2):  # a hull that reaches its box: carve those samples again in a box twice as wide
+        redo = torch.nonzero(on_box > 0).flatten()
+        if redo.numel() == 0:
+            break
+        hull_margin *= 2
+        p, m, ob = carve_lattice(
+            sil[redo], K[redo], T[redo], voxel_size, lo[redo] - hull_margin, hi[redo] + hull_margin, need[redo], 1
+        )
+        hull, hull_mask = _replace_rows(hull, hull_mask, redo, p, m)
+        on_box[redo] = ob
+    hull_grid, hull_outside = occupancy_grid(hull, hull_mask, out["grid_origin"], voxel_size, grid_size)
     uv, in_image = project_keypoints(out["keypoints"], K, T, cams.image_size)
     out.update(
         K=K,
@@ -201,3 +265,14 @@ def multiview_samples(
         hull_outside=hull_outside,
     )
     return out
+
+
+def _replace_rows(points, mask, rows, new_points, new_mask):
+    """Padded point sets with the frames ``rows`` replaced (padding widened to the larger of the two)."""
+    N = max(points.shape[1], new_points.shape[1])
+    points = torch.nn.functional.pad(points, (0, 0, 0, N - points.shape[1]))
+    mask = torch.nn.functional.pad(mask, (0, N - mask.shape[1]))
+    points[rows] = torch.nn.functional.pad(new_points, (0, 0, 0, N - new_points.shape[1]))
+    mask[rows] = torch.nn.functional.pad(new_mask, (0, N - new_mask.shape[1]))
+    n = int(mask.sum(1).max()) if mask.numel() else 0
+    return points[:, :n], mask[:, :n]
