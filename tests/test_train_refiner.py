@@ -1,0 +1,119 @@
+"""The worked example (scripts/train_refiner.py, torchhand.bench.train): its pieces, and its --quick run end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+import runpy
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchhand import HandModel, so3
+from torchhand.bench import train as T
+from torchhand.errors import TorchhandError
+
+SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_refiner.py"
+
+
+def _rotations(n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return so3.exp(torch.randn(n, 3, generator=g))
+
+
+def test_canonical_frame_is_a_rotation_and_follows_the_cloud():
+    model = HandModel()
+    g = torch.Generator().manual_seed(0)
+    pose = model.random_pose(3, generator=g)
+    local = model.keypoints(pose)  # any rigid cloud with a clear shape
+    pts = torch.cat([local, local[:, :5] * 0.5], 1)
+    mask = torch.ones(pts.shape[:2], dtype=torch.bool)
+    mu, A = T.canonical_frame(pts, mask)
+    eye = torch.eye(3).expand(3, 3, 3)
+    assert torch.allclose(A.transpose(-1, -2) @ A, eye, atol=1e-5)
+    assert torch.allclose(torch.linalg.det(A), torch.ones(3), atol=1e-5)
+    # a rigid motion of the cloud moves the frame with it: the canonical coordinates do not change
+    R, t = _rotations(3, 1), torch.tensor([0.1, -0.2, 0.3])
+    moved = pts @ R.transpose(-1, -2) + t
+    mu2, A2 = T.canonical_frame(moved, mask)
+    q, q2 = (pts - mu[:, None]) @ A, (moved - mu2[:, None]) @ A2
+    assert torch.allclose(q, q2, atol=1e-5)
+    # padding does not count
+    padded = torch.cat([pts, torch.full((3, 4, 3), 9.0)], 1)
+    mu3, A3 = T.canonical_frame(padded, torch.cat([mask, torch.zeros(3, 4, dtype=torch.bool)], 1))
+    assert torch.allclose(mu3, mu, atol=1e-6) and torch.allclose(A3, A, atol=1e-5)
+
+
+def test_world_pose_of_a_hypothesis_gives_its_keypoints():
+    model = HandModel()
+    net = T.PosePointNet(model, width=32, hypotheses=4)
+    q = torch.randn(5, 64, 3, generator=torch.Generator().manual_seed(2)) * 0.03
+    with torch.no_grad():
+        head = net(q)
+        kp_c = T.hypothesis_keypoints(model, head)  # canonical frame
+    assert head.R.shape == (5, 4, 3, 3) and head.joints.shape == (5, 4, 21)
+    assert bool(((head.joints >= model.lower[6:]) & (head.joints <= model.upper[6:])).all())
+    mu, A = torch.randn(5, 3) * 0.1, _rotations(5, 3)
+    pick = torch.tensor([0, 1, 2, 3, 1])
+    pose = T.world_pose(head, mu, A, pick)
+    world = model.keypoints(pose)
+    expect = mu[:, None] + kp_c[torch.arange(5), pick] @ A.transpose(-1, -2)
+    assert torch.allclose(world, expect, atol=1e-5)
+
+
+def test_the_start_of_the_network_is_the_prior_mean_with_the_fingers_along_the_longest_axis():
+    model = HandModel()
+    start = (model.lower[6:] + model.upper[6:]) / 2
+    net = T.PosePointNet(model, width=32, hypotheses=4, start_joints=start)
+    with torch.no_grad():
+        net.out.weight.zero_()
+        head = net(torch.randn(2, 16, 3))
+    assert torch.allclose(head.joints, start.expand(2, 4, -1), atol=1e-5)
+    fingers = head.R[..., :, 1]  # the hand's y axis in the canonical frame
+    assert torch.allclose(fingers[..., 0].abs(), torch.ones(2, 4), atol=1e-6)  # along the first principal axis
+    assert len({tuple(r.round().flatten().tolist()) for r in head.R[0]}) == 4  # four distinct hypotheses
+
+
+def test_bad_settings_are_typed_errors():
+    with pytest.raises(TorchhandError, match="test_seed"):
+        T.TrainConfig(train_seed=3, test_seed=3)
+    with pytest.raises(TorchhandError, match="num_points"):
+        T.TrainConfig(num_points=64, cache_points=32)
+    with pytest.raises(TorchhandError, match="hypotheses"):
+        T.PosePointNet(HandModel(), hypotheses=5)
+
+
+@pytest.mark.slow
+def test_quick_run_end_to_end(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "run"
+    monkeypatch.setattr(sys, "argv", [str(SCRIPT), "--quick", "--out", str(out)])
+    with pytest.raises(SystemExit) as exit_info:
+        runpy.run_path(str(SCRIPT), run_name="__main__")
+    assert exit_info.value.code == 0
+    printed = capsys.readouterr().out
+    assert "| supervised network + HandRefiner |" in printed
+    payload = json.loads((out / "results.json").read_text())
+    png = (out / "train_refiner.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(out.glob(".*tmp-*"))  # atomic writes leave no temporary file
+    res, hist = payload["results"], payload["history"]
+    n = payload["config"]["test_samples"]
+    for key, _ in T.VARIANTS:
+        assert len(res[key]["per_frame_mm"]) == n
+        assert all(math.isfinite(x) for x in res[key]["per_frame_mm"])
+    # both networks learnt something within a few epochs, from labels and from the voxels alone
+    for key in ("supervised", "self_supervised"):
+        err = hist[key]["test_error_mm"]
+        assert len(err) == payload["config"]["epochs" if key == "supervised" else "self_epochs"] + 1
+        assert err[-1] < 0.8 * err[0], (key, err)
+    # the refiner brings both networks' poses closer to the truth
+    assert res["supervised_refined"]["mean_mm"] < 0.5 * res["supervised"]["mean_mm"]
+    assert res["self_supervised_refined"]["median_mm"] < 0.5 * res["self_supervised"]["median_mm"]
+    assert 0 < res["supervised_refined"]["converged"] <= 1
+    assert set(payload["targets"]) >= {"refined_error_at_most_a_third", "self_supervised_refined_within_1.5x"}
+    # the label sets were generated with distinct seeds and are reused by a rerun
+    manifests = [json.loads((out / f"labels_{s}" / "manifest.json").read_text()) for s in ("train", "test")]
+    assert manifests[0]["config"]["seed"] != manifests[1]["config"]["seed"]
+    assert manifests[0]["samples"] == payload["config"]["train_samples"]
