@@ -17,6 +17,7 @@ from torchhand.bench import runner
 from torchhand.bench.accuracy import AccuracyBenchConfig
 from torchhand.bench.baseline import ChamferFit
 from torchhand.bench.ecm import EcmBenchConfig
+from torchhand.bench.labels import LabelsBenchConfig
 from torchhand.bench.model import ModelBenchConfig
 from torchhand.bench.observe import ObserveBenchConfig
 from torchhand.bench.prior import PriorBenchConfig
@@ -94,6 +95,7 @@ def tiny_run(tmp_path_factory):
         "startup": StartupBenchConfig(repeats=1, warmup=0, commands=("import torchhand",), probe_modules=False,
                                       **common),
         "prior": PriorBenchConfig(samples=200, bins=10, **common),
+        "labels": LabelsBenchConfig.for_device("cpu", quick=True, timing=TINY_TIMING, out_dir=str(out)),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -225,6 +227,20 @@ def test_startup_suite(tiny_run):
     assert r["minus_torch_s"] == pytest.approx(r["times_s"][0] - rows[REFERENCE]["times_s"][0])
     assert list(s["targets"]) == ["import torchhand - import torch <= 1 s"]
     assert s["passed"] == all(s["targets"].values()) and s["heavy_modules_loaded"] == {}
+
+
+def test_labels_suite(tiny_run):
+    s = tiny_run[0]["suites"]["labels"]
+    _check_suite_record(s, "labels")
+    rows = {r["preset"]: r for r in s["rows"]}
+    assert list(rows) == ["voxels", "multiview"] and [r["samples"] for r in rows.values()] == [16, 8]
+    for r in rows.values():
+        assert r["samples_per_s"] == pytest.approx(r["samples"] / r["seconds"]) and 0 < r["kB_per_sample"] < 200
+        assert r["keypoint_error_m"] < 1e-5  # the stored keypoints are the model's
+    mv = rows["multiview"]
+    assert mv["keypoint_2d_error_px"] < 1e-2 and mv["in_image_in_silhouette"] >= 0.98
+    assert mv["hull_holds_filled"] >= 0.99
+    assert all(v == "not judged (quick settings)" for v in s["targets"].values()) and len(s["targets"]) == 5
 
 
 def test_prior_suite(tiny_run):

@@ -499,7 +499,7 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--suite",
         metavar="NAMES",
-        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, or 'all' "
+        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, labels, or 'all' "
         "(default: carving, tracking and the Adam baseline)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
