@@ -533,3 +533,19 @@ def test_jitter_and_outliers_take_one_value_per_frame():
         jitter(pts, mask, lab, torch.tensor([0.0, -1.0, 0.0]))
     with pytest.raises(ShapeError):
         add_outliers(pts, mask, lab, torch.tensor([0.1, 0.2]))
+
+
+def test_fill_in_groups_of_frames_gives_the_same_voxels(monkeypatch):
+    # a batch whose boxes exceed the dense array's budget is filled in groups of frames: same output
+    import torchhand.observe.voxels as voxels_module
+
+    g = torch.Generator().manual_seed(3)
+    start = torch.rand(7, 4, 3, generator=g) * 0.3
+    end = start + 0.03 * torch.rand(7, 4, 3, generator=g)
+    radius = 0.006 * torch.rand(7, 4, generator=g)
+    valid = torch.rand(7, 4, generator=g) > 0.2
+    whole = fill_cylinders(start, end, radius, torch.arange(4), 0.003, valid=valid)
+    monkeypatch.setattr(voxels_module, "_DENSE_LIMIT", 3000)
+    grouped = fill_cylinders(start, end, radius, torch.arange(4), 0.003, valid=valid)
+    assert all(torch.equal(a, b) for a, b in zip(whole, grouped))
+    assert whole[1].sum() > 0

@@ -88,6 +88,9 @@ def pad_stack(
 # centres lying exactly on a surface (axis-aligned cylinders that start on a grid point) are counted the same
 # way on every device and dtype instead of by round-off.
 _BOUNDARY_TOL = 1e-3
+# Bytes of the dense array over the frames' boxes that one pass of fill_cylinders may use; larger batches are
+# filled in groups of frames (one frame alone may exceed it).
+_DENSE_LIMIT = 1 << 27
 
 
 def fill_cylinders(
@@ -110,8 +113,10 @@ def fill_cylinders(
 
     Each cylinder is scanned in grid columns of its axis-aligned bounding box; the voxels of a column that lie
     inside form one interval, solved in closed form, so only inside voxels are enumerated. Columns are
-    processed in chunks that produce at most ``chunk_size`` voxels, so the working memory is one chunk plus
-    the voxels found (a small multiple of the output), whatever the batch size. Centres within 0.1% of a
+    processed in chunks that produce at most ``chunk_size`` voxels; each voxel found marks its entry of one
+    dense byte array over every frame's bounding box (the lowest cylinder index wins), whose occupied entries
+    in index order are the output, so no sort is needed. The working memory is one chunk, the output and
+    one byte per voxel of the frames' boxes (about 0.1 MB per hand at 3 mm). Centres within 0.1% of a
     voxel outside a surface count as inside, so that centres exactly on a surface are counted the same way
     on every device and dtype.
 
@@ -175,6 +180,35 @@ def fill_cylinders(
     lo = torch.ceil((torch.minimum(start, end) - disc - tol) / vs).long()  # first grid index in the box
     hi = torch.floor((torch.maximum(start, end) + disc + tol) / vs).long()  # last grid index in the box
     dims = (hi - lo + 1).clamp_min(0)  # (B, P, 3)
+    use = use & (dims > 0).all(-1)
+
+    # Every frame's voxels are found in the box of its used cylinders, as indices of one dense array of all
+    # frames' boxes (frame-major, then x, y, z): the lowest cylinder index of each voxel is kept there, and the
+    # occupied entries, in index order, are the voxels in grid order.
+    big = torch.iinfo(torch.long).max // 4
+    box_lo = torch.where(use[..., None], lo, big).amin(1)  # (B, 3)
+    box_hi = torch.where(use[..., None], hi, -big).amax(1)
+    any_use = use.any(1)
+    box_lo = torch.where(any_use[:, None], box_lo, 0)
+    ext = torch.where(any_use[:, None], box_hi - box_lo + 1, 0)  # (B, 3)
+    vol = ext.prod(-1)
+    total_vol = int(vol.sum())
+    if B > 1 and total_vol > _DENSE_LIMIT:  # frames far apart or huge: fill groups of frames, then stack
+        group = (vol.cumsum(0) - 1) // _DENSE_LIMIT
+        parts = []
+        for k in torch.unique(group).tolist():
+            rows = torch.nonzero(group == k).flatten()
+            r_k = radius if radius.dim() == 1 else radius.index_select(0, rows)
+            v_k = valid if valid is None or valid.dim() == 1 else valid.index_select(0, rows.to(valid.device))
+            parts.append(fill_cylinders(start[rows], end[rows], r_k, labels, voxel_size, v_k, chunk_size))
+        N = max(p[0].shape[1] for p in parts)
+        return tuple(
+            torch.cat([torch.nn.functional.pad(p[i], (0, 0, 0, N - p[i].shape[1]) if i == 0 else (0, N - p[i].shape[1]),
+                                               value=(0, False, -1)[i]) for p in parts])
+            for i in range(3)
+        )  # fmt: skip
+    vol_off = vol.cumsum(0) - vol  # (B,) first entry of each frame's box
+    strides = torch.stack([ext[:, 1] * ext[:, 2], ext[:, 2], torch.ones_like(ext[:, 2])], -1)  # (B, 3)
 
     # Each cylinder is scanned in grid columns along the world axis a most oblique to its own axis
     # (smallest |d_a|, so 1 - d_a^2 >= 2/3); the voxels of a column inside the cylinder form one interval
@@ -186,17 +220,23 @@ def fill_cylinders(
     dims_w = dims.gather(-1, ax_w.unsqueeze(-1)).squeeze(-1)
     depth = dims.gather(-1, col_axis.unsqueeze(-1)).squeeze(-1)
     ncol = torch.where(use, dims_u * dims_w, 0).reshape(-1)  # (B*P,)
-
+    st = strides[:, None, :].expand(B, P, 3)
+    key0 = vol_off[:, None] + ((lo - box_lo[:, None]) * st).sum(-1)  # (B, P) entry of each box's first voxel
     ints = torch.cat(
-        [lo, dims_w.unsqueeze(-1), ax_u.unsqueeze(-1), ax_w.unsqueeze(-1), col_axis.unsqueeze(-1)], dim=-1
-    ).reshape(B * P, 7)
+        [lo, dims_w.unsqueeze(-1), ax_u.unsqueeze(-1), ax_w.unsqueeze(-1), col_axis.unsqueeze(-1),
+         key0.unsqueeze(-1), st.gather(-1, ax_u[..., None]), st.gather(-1, ax_w[..., None]),
+         st.gather(-1, col_axis[..., None])], dim=-1,
+    ).reshape(B * P, 11)  # fmt: skip
     floats = torch.cat([start, d, length.unsqueeze(-1), r.unsqueeze(-1)], dim=-1).reshape(B * P, 8)
     cum = ncol.cumsum(0)
     total = int(cum[-1]) if cum.numel() else 0
     max_depth = int(torch.where(use, depth, 0).max()) if use.numel() else 0
     step = max(1, chunk_size // max(1, max_depth))
+    code_dtype = torch.int8 if P < 127 else (torch.int16 if P < 32767 else torch.int32)
+    empty = torch.iinfo(code_dtype).max
+    dense = torch.full((int(vol.sum()),), empty, dtype=code_dtype, device=device)
+    cyl_code = (torch.arange(B * P, device=device) % P).to(code_dtype)
 
-    kept_idx, kept_cyl = [], []
     for s0 in range(0, total, step):
         flat = torch.arange(s0, min(s0 + step, total), device=device)
         cyl = torch.searchsorted(cum, flat, right=True)
@@ -233,30 +273,22 @@ def fill_cylinders(
         ok = (disc_q >= 0) & (flat_cap | ((t0 >= -tol) & (t0 <= c[:, 6] + tol)))
         count = torch.where(ok, (k_hi - k_lo + 1).clamp_min(0), 0)
         nz = count > 0
-        count, k_lo, base, cyl, a_col = count[nz], k_lo[nz], base[nz], cyl[nz], a_col[nz]
+        count, cyl, gk = count[nz], cyl[nz], g[nz]
+        col_key = gk[:, 7] + iu[nz] * gk[:, 8] + iw[nz] * gk[:, 9] + k_lo[nz] * gk[:, 10]
         col = torch.repeat_interleave(torch.arange(count.numel(), device=device), count)
         off = torch.arange(col.numel(), device=device) - (count.cumsum(0) - count).index_select(0, col)
-        idx = base.index_select(0, col)
-        idx.scatter_add_(1, a_col.index_select(0, col), (k_lo.index_select(0, col) + off).unsqueeze(1))
-        kept_idx.append(idx)
-        kept_cyl.append(cyl.index_select(0, col))
+        key = col_key.index_select(0, col) + off * gk[:, 10].index_select(0, col)
+        dense.scatter_reduce_(0, key, cyl_code.index_select(0, cyl).index_select(0, col), "amin")
 
-    if kept_idx:
-        idx = torch.cat(kept_idx)
-        cyl = torch.cat(kept_cyl)
-    else:
-        idx = torch.zeros(0, 3, dtype=torch.long, device=device)
-        cyl = torch.zeros(0, dtype=torch.long, device=device)
-    batch = cyl // P
-    # Candidates come in order of flat cylinder index (b * P + p), so after a stable sort by (batch, grid
-    # index) the first of each run of equal keys is the lowest-index cylinder containing that voxel.
-    order = _lexsort_stable(batch, idx)
-    if order.numel() > 1:
-        b_s, i_s = batch[order], idx[order]
-        first = torch.ones_like(order, dtype=torch.bool)
-        first[1:] = (b_s[1:] != b_s[:-1]) | (i_s[1:] != i_s[:-1]).any(-1)
-        order = order[first]
-    batch, idx, cyl = batch[order], idx[order], cyl[order]
+    keys = torch.nonzero(dense != empty).squeeze(1)  # ascending: frame, then grid order
+    code = dense.index_select(0, keys).long()
+    batch = torch.searchsorted(vol_off + vol, keys, right=True)
+    rem = keys - vol_off.index_select(0, batch)
+    sb = strides.index_select(0, batch)
+    i = rem // sb[:, 0]
+    rem = rem - i * sb[:, 0]
+    j = rem // sb[:, 1]
+    idx = torch.stack([i, j, rem - j * sb[:, 1]], -1) + box_lo.index_select(0, batch)
 
     n = torch.bincount(batch, minlength=B)
     N = int(n.max()) if B > 0 and batch.numel() else 0
@@ -266,28 +298,8 @@ def fill_cylinders(
     out_labels = torch.full((B, N), -1, dtype=torch.long, device=device)
     points[batch, pos] = idx.to(dtype) * vs
     mask[batch, pos] = True
-    out_labels[batch, pos] = labels.long()[cyl % P]
+    out_labels[batch, pos] = labels.long()[code]
     return points, mask, out_labels
-
-
-def _lexsort_stable(batch: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """Stable permutation sorting rows by ``(batch, idx[:, 0], idx[:, 1], idx[:, 2])``.
-
-    One sort of a packed int64 key when the ranges fit in 62 bits (always for hands), else a stable
-    least-significant-first radix of four sorts.
-    """
-    if idx.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.long, device=idx.device)
-    rel = idx - idx.min(0).values
-    ext = [int(e) + 1 for e in rel.max(0).values.tolist()]
-    nb = int(batch.max()) + 1
-    if nb * ext[0] * ext[1] * ext[2] < (1 << 62):
-        key = ((batch * ext[0] + rel[:, 0]) * ext[1] + rel[:, 1]) * ext[2] + rel[:, 2]
-        return torch.sort(key, stable=True).indices
-    order = torch.arange(idx.shape[0], device=idx.device)
-    for col in (rel[:, 2], rel[:, 1], rel[:, 0], batch):
-        order = order[torch.sort(col[order], stable=True).indices]
-    return order
 
 
 def _check_voxel_set(points: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor) -> tuple[int, int]:
