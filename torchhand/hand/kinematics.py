@@ -1,8 +1,15 @@
-"""Batched kinematics of the hand on tensors: the palm transform and point Jacobians of the articulated chain.
+"""Batched kinematics of the hand on tensors: the chain's forward kinematics, the palm transform and point
+Jacobians of the articulated chain.
 
 The palm pose (translation ``c`` and axis-angle ``omega``, world frame) is applied outside the URDF chain,
 because pytorch-kinematics has no floating base. Jacobians take the palm rotation as a local increment:
 ``R_palm <- R_palm exp(delta)``.
+
+:func:`chain_transforms` is the chain's forward kinematics in plain tensor operations (no in-place writes, no
+``autograd.Function``, no data-dependent control flow), so that ``torch.compile(fullgraph=True)``,
+``torch.func.vmap``/``jacrev`` and second derivatives go through it. It runs the same floating-point operations
+in the same order as pytorch-kinematics' ``forward_kinematics_tensor`` (0.10) and gives bit-identical
+transforms; the topology comes from the chain pytorch-kinematics parsed (:class:`torchhand.hand.urdf.KinematicChain`).
 """
 
 from __future__ import annotations
@@ -13,16 +20,78 @@ import torch
 from torchhand import so3
 from torchhand.layout import NUM_PALM, NUM_PARAMS, PALM_R, PALM_T
 
-__all__ = ["palm_transform", "moving_joint_table", "point_jacobian"]
+__all__ = ["axis_angle_transforms", "chain_transforms", "palm_transform", "moving_joint_table", "point_jacobian"]
+
+
+def _homogeneous(R: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
+    """``[[R, t], [0, 1]] (..., 4, 4)`` of rotations ``R (..., 3, 3)`` and translations ``t (..., 3)`` (zero
+    when ``None``), built without in-place writes (so ``vmap`` and double backward go through it)."""
+    col = torch.zeros_like(R[..., :1]) if t is None else t[..., :, None]
+    bottom = torch.cat([torch.zeros_like(R[..., :1, :]), torch.ones_like(R[..., :1, :1])], -1)  # (..., 1, 4)
+    return torch.cat([torch.cat([R, col], -1), bottom], -2)
 
 
 def palm_transform(pose: torch.Tensor) -> torch.Tensor:
     """World transform of the palm ``(..., 4, 4)`` from poses ``(..., D)``."""
-    T = torch.zeros(*pose.shape[:-1], 4, 4, dtype=pose.dtype, device=pose.device)
-    T[..., :3, :3] = so3.exp(pose[..., PALM_R])
-    T[..., :3, 3] = pose[..., PALM_T]
-    T[..., 3, 3] = 1.0
-    return T
+    return _homogeneous(so3.exp(pose[..., PALM_R]), pose[..., PALM_T])
+
+
+def axis_angle_transforms(axes: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotations by ``theta (...)`` about unit ``axes (..., 3)`` as homogeneous transforms ``(..., 4, 4)``.
+
+    ``R = c I + (1 - c) k k^T + s [k]_x`` entry by entry, in the order pytorch-kinematics computes it.
+    """
+    c = torch.cos(theta)
+    one_minus_c = 1 - c
+    s = torch.sin(theta)
+    kx, ky, kz = torch.unbind(axes, -1)
+    rows = (
+        (c + kx * kx * one_minus_c, kx * ky * one_minus_c - kz * s, kx * kz * one_minus_c + ky * s),
+        (ky * kx * one_minus_c + kz * s, c + ky * ky * one_minus_c, ky * kz * one_minus_c - kx * s),
+        (kz * kx * one_minus_c - ky * s, kz * ky * one_minus_c + kx * s, c + kz * kz * one_minus_c),
+    )
+    R = torch.stack([torch.stack(r, -1) for r in rows], -2)
+    return _homogeneous(R)
+
+
+def chain_transforms(
+    theta: torch.Tensor,
+    axes: torch.Tensor,
+    offsets: torch.Tensor,
+    is_revolute: torch.Tensor,
+    frame_joint: tuple[int, ...],
+    parent: tuple[int, ...],
+    levels: tuple[tuple[int, ...], ...],
+) -> torch.Tensor:
+    """Forward kinematics of a tree of revolute and fixed joints: ``T_root_frame (F, B, 4, 4)``, frames first.
+
+    Args:
+        theta: ``(B, n)`` joint angles. axes: ``(n, 3)`` unit joint axes in the child frames.
+        offsets: ``(F, 4, 4)`` fixed transform of each frame in its parent's (the joint origin).
+        is_revolute: ``(F,)`` bool, whether a revolute joint moves the frame (else it is fixed to its parent).
+        frame_joint: per frame the index of its joint (any index, e.g. 0, for fixed frames).
+        parent: per frame the index of its parent frame (-1 for the root).
+        levels: frame indices by depth, the root's level first (every frame's parent in an earlier level).
+
+    Each frame is ``T_root_parent @ offset @ R(axis, theta)``; the frames of one level are one batched matmul.
+    Differentiable by plain autograd (any order) in ``theta``, ``axes`` and ``offsets``.
+    """
+    B = theta.shape[0]
+    F = offsets.shape[0]
+    rev = axis_angle_transforms(axes.unsqueeze(0).expand(B, -1, -1), theta)  # (B, n, 4, 4)
+    per_frame = rev[:, list(frame_joint)].permute(1, 0, 2, 3)  # (F, B, 4, 4)
+    eye = torch.eye(4, dtype=theta.dtype, device=theta.device)
+    joint = torch.where(is_revolute.reshape(-1, 1, 1, 1), per_frame, eye.reshape(1, 1, 4, 4).expand(F, B, 4, 4))
+    local = offsets.unsqueeze(1) @ joint  # (F, B, 4, 4)
+    T: list[torch.Tensor | None] = [None] * F
+    for i in levels[0]:
+        T[i] = local[i]
+    for level in levels[1:]:
+        idx = list(level)
+        world = torch.stack([T[parent[i]] for i in idx]) @ local[idx]
+        for k, i in enumerate(idx):
+            T[i] = world[k]
+    return torch.stack(T)
 
 
 def moving_joint_table(moved_by: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,7 @@ methods (:meth:`~HandModel.keypoints`, :meth:`~HandModel.gaussians`, ...) pick o
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from dataclasses import dataclass, fields
@@ -31,8 +32,8 @@ from torchhand.errors import (
     value_checks_enabled,
 )
 from torchhand.hand.kinematics import moving_joint_table, palm_transform, point_jacobian
-from torchhand.hand.shape import HandShape
-from torchhand.hand.urdf import HandDescription, parse_urdf
+from torchhand.hand.shape import HandShape, shape_geometry
+from torchhand.hand.urdf import BACKENDS, HandDescription, parse_urdf
 from torchhand.layout import (
     JOINT_NAMES,
     JOINTS,
@@ -51,7 +52,7 @@ from torchhand.layout import (
 )
 from torchhand.solver import SolverInfo, gauss_newton
 
-__all__ = ["HandModel", "HandState", "Jacobians", "PARAM_NAMES", "retract_pose"]
+__all__ = ["HandGeometry", "HandModel", "HandState", "Jacobians", "PARAM_NAMES", "retract_pose"]
 
 #: what :meth:`HandModel.state` differentiates: nothing, the keypoints, the segments (means and rotations,
 #: what the estimator needs) or all of them
@@ -137,12 +138,108 @@ class HandState:
         return HandState(**out)
 
 
+#: the tensors that define a hand's shape, persistent in the state_dict (a learnable-shape model derives them
+#: from ``shape_vector`` on every call and writes them into its state_dict too)
+_SHAPE_TENSORS = (
+    "chain_offsets",
+    "segment_volumes",
+    "segment_means_local",
+    "segment_covariances_local",
+    "cylinder_ends_local",
+    "cylinder_radius",
+)
+#: derived from the segment covariances: the principal axes (never in the state_dict)
+_PRINCIPAL = ("segment_variances", "segment_axes_local")
+#: the format tag of the model's extra state
+_STATE_FORMAT = "torchhand.hand"
+
+
+@dataclass
+class HandGeometry:
+    """The shape-derived tensors the kinematics use (differentiable in ``shape_vector`` for a learnable shape).
+
+    Attributes:
+        chain_offsets: ``(F, 4, 4)`` the fixed transform of each chain frame in its parent's (the joint origins).
+        segment_volumes: ``(16,)``. segment_means_local: ``(16, 3)``. segment_covariances_local:
+        ``(16, 3, 3)`` (the moments of each segment's uniformly filled solids, in the segment frame).
+        cylinder_ends_local: ``(P, 2, 3)`` start and end of each solid cylinder in its segment frame.
+        cylinder_radius: ``(P,)``.
+    """
+
+    chain_offsets: torch.Tensor
+    segment_volumes: torch.Tensor
+    segment_means_local: torch.Tensor
+    segment_covariances_local: torch.Tensor
+    cylinder_ends_local: torch.Tensor
+    cylinder_radius: torch.Tensor
+
+
+def _cylinder_geometry(vector: torch.Tensor, side: str, frame_names: tuple[str, ...]) -> HandGeometry:
+    """:class:`HandGeometry` of a shape vector ``(52,)`` by :func:`~torchhand.hand.shape.shape_geometry`: the
+    moments of each segment's cylinders combined by volume, as :meth:`HandDescription.segment_moments` does."""
+    offsets, cylinders = shape_geometry(vector, side)
+    eye4 = torch.eye(4, dtype=vector.dtype, device=vector.device)
+    chain_offsets = torch.stack([offsets.get(name, eye4) for name in frame_names])
+    seg = [SEGMENT_NAMES.index(c[0]) for c in cylinders]
+    centre = torch.stack([c[1] for c in cylinders])  # (P, 3)
+    R = torch.stack([c[2] for c in cylinders])  # (P, 3, 3)
+    radius = torch.stack([c[3] for c in cylinders])  # (P,)
+    length = torch.stack([c[4] for c in cylinders])
+    vol = math.pi * radius * radius * length
+    local = torch.diag_embed(torch.stack([radius * radius / 4, radius * radius / 4, length * length / 12], -1))
+    C = R @ local @ R.transpose(-1, -2)
+    index = torch.tensor(seg, device=vector.device)
+    zeros = vector.new_zeros(NUM_SEGMENTS)
+    volume = zeros.index_add(0, index, vol)
+    mean = vector.new_zeros(NUM_SEGMENTS, 3).index_add(0, index, vol[:, None] * centre) / volume[:, None]
+    second = C + centre[:, :, None] * centre[:, None, :]
+    second = vector.new_zeros(NUM_SEGMENTS, 3, 3).index_add(0, index, vol[:, None, None] * second)
+    cov = second / volume[:, None, None] - mean[:, :, None] * mean[:, None, :]
+    half = R[..., 2] * (length / 2)[:, None]
+    ends = torch.stack([centre - half, centre + half], 1)
+    return HandGeometry(chain_offsets, volume, mean, 0.5 * (cov + cov.transpose(-1, -2)), ends, radius)
+
+
+def _principal_axes(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Ascending variances ``(16, 3)`` and principal axes ``(16, 3, 3)`` (columns, proper rotations) of segment
+    covariances ``(16, 3, 3)``, decomposed in float64 on the CPU and cast back (no gradient)."""
+    variances, U = torch.linalg.eigh(cov.detach().double().cpu())
+    U[:, :, 2] *= torch.linalg.det(U).sign()[:, None]
+    return variances.to(cov.device, cov.dtype), U.to(cov.device, cov.dtype)
+
+
 class HandModel(nn.Module):
     """The articulated hand: kinematics, segment Gaussians, keypoints, Jacobians and inverse kinematics.
 
-    Build it with ``HandModel()`` (the default right hand, ``side="left"`` for its mirror image),
-    :meth:`from_urdf` or :meth:`from_shape`. ``.to(device, dtype)`` moves everything, the
-    pytorch-kinematics chain included.
+    Build it with ``HandModel()`` (the default right hand, ``side="left"`` for its mirror image,
+    ``shape=HandShape(...)`` for another hand), :meth:`from_urdf` or :meth:`from_shape`. ``.to(device, dtype)``
+    moves everything, the pytorch-kinematics chain included.
+
+    **A real module.** The hand is in the ``state_dict``: the tensors the kinematics use (``chain_offsets``,
+    ``segment_volumes``, ``segment_means_local``, ``segment_covariances_local``, ``cylinder_ends_local``,
+    ``cylinder_radius``; see :class:`HandGeometry`), the joint ``axes`` and limits ``lower``/``upper``,
+    ``shape_vector`` (the :meth:`HandShape.to_vector` of a hand built from a shape) and an extra state (side,
+    name, the chain's frames and parents, the URDF text). ``load_state_dict`` of another hand's state_dict
+    makes this model that hand (derived tensors, the chain and :attr:`description` follow); one of the other
+    side, another topology or with tensors of other sizes raises :class:`~torchhand.errors.ModelError`.
+    ``torch.save(model.state_dict())`` loads back with ``torch.load(..., weights_only=True)``.
+
+    **A learnable shape.** ``HandModel(learnable_shape=True)`` (or ``from_shape(shape, learnable_shape=True)``)
+    holds the shape as the parameter ``model.shape_vector``, an ``nn.Parameter (52,)`` in
+    :meth:`HandShape.vector_names` order (metres and radians; the same vector for a left hand, which mirrors
+    it). The shape tensors above are then computed from it on every call (the URDF's geometry, unrounded:
+    :func:`~torchhand.hand.shape.shape_geometry`), so keypoints, Gaussians, :meth:`state` and the attributes
+    ``model.segment_covariances_local`` etc. are differentiable in it to any order: ``loss.backward()`` leaves
+    the gradient in ``model.shape_vector.grad``, or take ``torch.autograd.grad(loss, model.shape_vector)``.
+    The principal axes (``segment_variances``, ``segment_axes_local``, used by the estimator's M-step) are
+    computed from it without gradient. :meth:`hand_shape` gives the current :class:`HandShape`.
+
+    **torch-native.** Forward kinematics is plain tensor code (:func:`~torchhand.hand.kinematics.chain_transforms`
+    on the chain pytorch-kinematics parsed; ``backend="pk"`` runs pytorch-kinematics' own kernel, bit-identical).
+    With value checks off (:func:`torchhand.errors.set_value_checks`) ``torch.compile(model.keypoints,
+    fullgraph=True)`` (and :meth:`gaussians`, :meth:`state`) compile without graph breaks; ``torch.func.vmap``,
+    ``jacrev`` and second derivatives go through; under ``torch.autocast`` the geometry runs in the model's
+    dtype (float16/bfloat16 poses are cast up; 16-bit kinematics would be millimetres off).
     """
 
     param_names: tuple[str, ...] = PARAM_NAMES
@@ -150,13 +247,40 @@ class HandModel(nn.Module):
     segment_names: tuple[str, ...] = SEGMENT_NAMES
     joint_names: tuple[str, ...] = JOINT_NAMES
 
-    def __init__(self, urdf: str | None = None, side: str = "right", dtype: torch.dtype = torch.float32):
+    def __init__(
+        self,
+        urdf: str | None = None,
+        side: str = "right",
+        dtype: torch.dtype = torch.float32,
+        *,
+        shape: HandShape | None = None,
+        learnable_shape: bool = False,
+        backend: str = "native",
+    ):
         super().__init__()
+        if backend not in BACKENDS:
+            raise ModelError(f"HandModel: backend must be one of {BACKENDS}, got {backend!r}")
+        if urdf is not None and shape is not None:
+            raise ModelError("HandModel: give a urdf or a shape, not both")
         if urdf is None:
-            urdf = HandShape().to_urdf(side)
+            shape = HandShape() if shape is None else shape
+            if not isinstance(shape, HandShape):
+                raise ModelError(f"HandModel: shape must be a HandShape, got {type(shape).__name__}")
+            urdf = shape.to_urdf(side)
+        elif learnable_shape:
+            raise ModelError(
+                "HandModel: learnable_shape=True needs a HandShape (HandModel(shape=...) or HandModel.from_shape); "
+                "a URDF has no shape vector"
+            )
+        if learnable_shape and backend != "native":
+            raise ModelError("HandModel: learnable_shape=True needs backend='native'")
+        self.backend = backend
+        self.learnable_shape = bool(learnable_shape)
         desc, chain = parse_urdf(urdf)
         self.description: HandDescription = desc
         self.side = "left" if "_left_" in desc.name else side
+        self.has_boxes = any(p.kind == "box" for p in desc.primitives)
+        self._shape_name = None if shape is None else shape.name
         self.chain = chain.to(dtype=dtype)
         # one gather of every frame we need: segments, keypoints, joint child frames
         names = SEGMENT_NAMES + KEYPOINT_FRAMES + desc.joint_child
@@ -165,25 +289,32 @@ class HandModel(nn.Module):
         # float32 -> float64 keeps no float32 rounding
         self._constants: dict[str, torch.Tensor] = {}
 
-        def buf(name, value, dt=None):
-            t = torch.as_tensor(np.asarray(value))
+        def buf(name, value, dt=None, persistent=False):
+            t = torch.as_tensor(np.asarray(value) if not isinstance(value, torch.Tensor) else value)
             if dt is None:
                 t = t.to(torch.float64)
                 self._constants[name] = t
                 t = t.to(dtype)
-            self.register_buffer(name, t.to(dt) if dt is not None else t, persistent=False)
+            self.register_buffer(name, t.to(dt) if dt is not None else t, persistent=persistent)
 
-        vol, mean, cov = desc.segment_moments()
-        buf("axes", desc.axes)
+        if self.learnable_shape:
+            self.shape_vector = nn.Parameter(shape.to_vector(dtype=dtype))
+        else:
+            if shape is not None:
+                buf("shape_vector", shape.to_vector(), persistent=True)
+            vol, mean, cov = desc.segment_moments()
+            buf("chain_offsets", chain._offsets, persistent=True)
+            buf("segment_volumes", vol, persistent=True)
+            buf("segment_means_local", mean, persistent=True)
+            buf("segment_covariances_local", cov, persistent=True)
+        buf("axes", desc.axes, persistent=True)
         inf = np.full(3, np.inf)
-        buf("lower", np.concatenate([-inf, -inf, desc.lower]))
-        buf("upper", np.concatenate([inf, inf, desc.upper]))
-        buf("segment_volumes", vol)
-        buf("segment_means_local", mean)
-        buf("segment_covariances_local", cov)
-        self.register_buffer("segment_variances", torch.empty(0, dtype=dtype), persistent=False)
-        self.register_buffer("segment_axes_local", torch.empty(0, dtype=dtype), persistent=False)
-        self._principal_axes()
+        buf("lower", np.concatenate([-inf, -inf, desc.lower]), persistent=True)
+        buf("upper", np.concatenate([inf, inf, desc.upper]), persistent=True)
+        if not self.learnable_shape:
+            self.register_buffer("segment_variances", torch.empty(0, dtype=dtype), persistent=False)
+            self.register_buffer("segment_axes_local", torch.empty(0, dtype=dtype), persistent=False)
+            self._principal_axes()
         seg_moved = [[float(j in desc.moving_joints(s)) for j in JOINT_NAMES] for s in SEGMENT_NAMES]
         kp_moved = [[float(j in desc.moving_joints(f)) for j in JOINT_NAMES] for f in KEYPOINT_FRAMES]
         buf("segment_moved_by", seg_moved)
@@ -192,14 +323,14 @@ class HandModel(nn.Module):
         buf("point_joints", jidx, torch.long)
         # solids, for simulators: cylinders only (start/end in the segment frame), boxes listed apart
         cyl = [p for p in desc.primitives if p.kind == "cylinder"]
-        ends = []
-        for p in cyl:
-            a = p.T_link_prim[:3, 2] * p.size[1] / 2
-            ends.append([p.T_link_prim[:3, 3] - a, p.T_link_prim[:3, 3] + a])
-        buf("cylinder_ends_local", np.array(ends).reshape(-1, 2, 3))
-        buf("cylinder_radius", [p.size[0] for p in cyl])
+        if not self.learnable_shape:
+            ends = []
+            for p in cyl:
+                a = p.T_link_prim[:3, 2] * p.size[1] / 2
+                ends.append([p.T_link_prim[:3, 3] - a, p.T_link_prim[:3, 3] + a])
+            buf("cylinder_ends_local", np.array(ends).reshape(-1, 2, 3), persistent=True)
+            buf("cylinder_radius", [p.size[0] for p in cyl], persistent=True)
         buf("cylinder_segment", [p.segment for p in cyl], torch.long)
-        self.has_boxes = any(p.kind == "box" for p in desc.primitives)
         # the segment each joint drives directly (through a zero-length knuckle link where there is one)
         child_segment = []
         for link in desc.joint_child:
@@ -210,7 +341,9 @@ class HandModel(nn.Module):
 
     # ------------------------------------------------------------------ constructors
     @classmethod
-    def from_urdf(cls, path_or_text: str | os.PathLike, dtype: torch.dtype = torch.float32) -> HandModel:
+    def from_urdf(
+        cls, path_or_text: str | os.PathLike, dtype: torch.dtype = torch.float32, backend: str = "native"
+    ) -> HandModel:
         """Load a hand from a URDF file path or URDF text."""
         text = str(path_or_text)
         if not text.lstrip().startswith("<"):
@@ -218,12 +351,20 @@ class HandModel(nn.Module):
                 text = Path(path_or_text).read_text()
             except (OSError, UnicodeDecodeError) as e:
                 raise ModelError(f"URDF file {str(path_or_text)!r} cannot be read: {e}") from e
-        return cls(text, dtype=dtype)
+        return cls(text, dtype=dtype, backend=backend)
 
     @classmethod
-    def from_shape(cls, shape: HandShape, side: str = "right", dtype: torch.dtype = torch.float32) -> HandModel:
-        """The hand of a :class:`HandShape` (right, or its mirror image with ``side="left"``)."""
-        return cls(shape.to_urdf(side), side=side, dtype=dtype)
+    def from_shape(
+        cls,
+        shape: HandShape,
+        side: str = "right",
+        dtype: torch.dtype = torch.float32,
+        learnable_shape: bool = False,
+        backend: str = "native",
+    ) -> HandModel:
+        """The hand of a :class:`HandShape` (right, or its mirror image with ``side="left"``); its shape vector
+        is a parameter with ``learnable_shape=True``."""
+        return cls(side=side, dtype=dtype, shape=shape, learnable_shape=learnable_shape, backend=backend)
 
     @classmethod
     def load(cls, path: str | os.PathLike | None, side: str = "right", dtype=torch.float32) -> HandModel:
@@ -240,7 +381,8 @@ class HandModel(nn.Module):
         for name, value in self._constants.items():
             setattr(self, name, value.to(device, dtype))
         self.chain = self.chain.to(dtype=dtype, device=device)
-        self._principal_axes()
+        if not self.learnable_shape:
+            self._principal_axes()
         return self
 
     def _principal_axes(self) -> None:
@@ -249,11 +391,121 @@ class HandModel(nn.Module):
 
         Decomposed in float64 from the covariances as the model's dtype holds them, then cast to that dtype.
         """
-        cov = self.segment_covariances_local
-        variances, U = torch.linalg.eigh(cov.double().cpu())
-        U[:, :, 2] *= torch.linalg.det(U).sign()[:, None]
-        self.segment_variances = variances.to(cov.device, cov.dtype)
-        self.segment_axes_local = U.to(cov.device, cov.dtype)
+        self.segment_variances, self.segment_axes_local = _principal_axes(self.segment_covariances_local)
+
+    # ------------------------------------------------------------------ the shape
+    def __getattr__(self, name: str):
+        # a learnable shape: the shape tensors are functions of the parameter, computed where they are read
+        if name in _SHAPE_TENSORS or name in _PRINCIPAL:
+            params = self.__dict__.get("_parameters")
+            if params is not None and "shape_vector" in params:
+                if name in _PRINCIPAL:
+                    return _principal_axes(self.geometry().segment_covariances_local)[_PRINCIPAL.index(name)]
+                return getattr(self.geometry(), name)
+        return super().__getattr__(name)
+
+    def geometry(self) -> HandGeometry:
+        """The shape tensors the kinematics use (:class:`HandGeometry`): the buffers, or for a learnable shape
+        computed from ``shape_vector`` (differentiable in it)."""
+        if self.learnable_shape:
+            return _cylinder_geometry(self.shape_vector, self.side, self.chain.frame_names)
+        return HandGeometry(*(self._buffers[n] for n in _SHAPE_TENSORS))
+
+    def hand_shape(self) -> HandShape | None:
+        """The current :class:`HandShape` of a hand built from one (``None`` for a URDF's): from
+        ``shape_vector``, which a learnable shape changes as it trains."""
+        v = self.__dict__["_parameters"].get("shape_vector")
+        if v is None:
+            v = self._buffers.get("shape_vector")
+        if v is None:
+            return None
+        return HandShape.from_vector(v.detach(), name=self._shape_name or "from_vector")
+
+    def get_extra_state(self) -> dict:
+        urdf = self.description.urdf
+        if self.learnable_shape:
+            try:  # the URDF of the shape as it is now
+                urdf = self.hand_shape().to_urdf(self.side)
+            except TorchhandError:  # a shape trained into non-positive sizes: the tensors still define the hand
+                pass
+        return {
+            "format": _STATE_FORMAT,
+            "version": 1,
+            "side": self.side,
+            "name": self.description.name,
+            "frames": list(self.chain.frame_names),
+            "parents": list(self.chain.parent),
+            "urdf": urdf,
+        }
+
+    def set_extra_state(self, state) -> None:
+        # checked in _load_from_state_dict; the description follows the loaded hand
+        if state["urdf"] != self.description.urdf:
+            desc, _ = parse_urdf(state["urdf"])
+            self.description = desc
+            self.has_boxes = any(p.kind == "box" for p in desc.primitives)
+
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        if self.learnable_shape:  # the derived tensors too, so a fixed-shape model loads this state_dict
+            g = self.geometry()
+            for name in _SHAPE_TENSORS:
+                t = getattr(g, name)
+                destination[prefix + name] = t if keep_vars else t.detach()
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                              error_msgs):  # fmt: skip
+        where = f"state_dict{f' (prefix {prefix!r})' if prefix else ''}"
+        own = ("shape_vector",) if "shape_vector" in self._parameters or "shape_vector" in self._buffers else ()
+        required = (*own, *_SHAPE_TENSORS, "axes", "lower", "upper")
+        present = [n for n in (*required, "shape_vector") if prefix + n in state_dict]
+        extra = state_dict.get(prefix + "_extra_state")
+        if extra is None and not present:
+            # nothing of a hand: missing keys, which a strict load reports and a non-strict one skips
+            missing_keys.extend(prefix + n for n in (*required, "_extra_state"))
+            return
+        if not isinstance(extra, dict) or extra.get("format") != _STATE_FORMAT:
+            raise ModelError(f"{where}: not a HandModel's state_dict (no hand description '{prefix}_extra_state')")
+        if extra.get("side") != self.side:
+            raise ModelError(
+                f"{where}: holds a {extra.get('side')} hand, this model is a {self.side} hand "
+                f"(load it into HandModel(side={extra.get('side')!r}))"
+            )
+        if tuple(extra.get("frames", ())) != self.chain.frame_names or tuple(extra.get("parents", ())) != tuple(
+            self.chain.parent
+        ):
+            raise ModelError(f"{where}: a hand of another topology (frames {extra.get('frames')}), this model has "
+                             f"frames {list(self.chain.frame_names)}")  # fmt: skip
+        missing = [n for n in required if prefix + n not in state_dict]
+        if missing:
+            hint = ""
+            if "shape_vector" in missing:
+                hint = " (a hand built from a URDF has no shape vector: load it into HandModel.from_urdf)"
+            raise ModelError(f"{where}: the hand lacks {missing}{hint}")
+        if not own and prefix + "shape_vector" in state_dict:
+            raise ModelError(f"{where}: holds a hand built from a HandShape ('shape_vector'); this model was built "
+                             "from a URDF: load it into HandModel() or HandModel.from_shape")  # fmt: skip
+        g = self.geometry()
+        for n in required:
+            have = getattr(g, n) if n in _SHAPE_TENSORS else getattr(self, n)
+            got = state_dict[prefix + n]
+            if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(have.shape):
+                shown = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+                raise ModelError(f"{where}: {prefix}{n}: expected shape {tuple(have.shape)}, got {shown}")
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                                      error_msgs)  # fmt: skip
+        if self.learnable_shape:  # derived from the loaded vector
+            derived = {prefix + n for n in _SHAPE_TENSORS}
+            unexpected_keys[:] = [k for k in unexpected_keys if k not in derived]
+        # the float64 masters from the loaded values (a float64 state_dict keeps its precision)
+        for n in required:
+            if n in self._constants:
+                self._constants[n] = state_dict[prefix + n].detach().to("cpu", torch.float64)
+                setattr(self, n, self._constants[n].to(self.device, self.dtype))
+        offsets = self._constants["chain_offsets"] if not self.learnable_shape else self.chain._offsets
+        self.chain.set_offsets(offsets, self._constants["axes"])
+        if not self.learnable_shape:
+            self._principal_axes()
 
     @property
     def dtype(self) -> torch.dtype:
@@ -294,34 +546,54 @@ class HandModel(nn.Module):
         """Forward kinematics of poses ``(..., 27)``, with the Jacobians asked for.
 
         Args:
-            pose: ``(..., 27)`` in the model's dtype and on its device.
+            pose: ``(..., 27)`` in the model's dtype and on its device (under ``torch.autocast`` a float16 or
+                bfloat16 pose is cast to the model's dtype: the geometry always runs in it, autocast off).
             jacobians: ``"none"``; ``"keypoints"`` (``J_keypoints``); ``"segments"`` (``J_means`` and
                 ``J_rotations``, no covariances: what the estimator needs); ``"all"``.
-            check: check the pose (shape, dtype, device and finiteness; the finiteness check syncs with a GPU).
+            check: check the pose (shape, dtype, device and finiteness; the finiteness check syncs with a GPU
+                and is a value check, off with :func:`torchhand.errors.set_value_checks`).
                 The estimator's loops pass ``False``: their poses come from checked inputs.
-            analytical_grad: pytorch-kinematics' analytic backward (``False``: autograd through its forward,
-                which supports double backward).
+            analytical_grad: ``backend="pk"`` only: pytorch-kinematics' analytic backward (``False``: autograd
+                through its forward, which supports double backward). The native backend (the default) is
+                differentiated by plain autograd, to any order.
 
         Returns:
             A :class:`HandState` whose fields keep the poses' leading dims.
         """
         if jacobians not in _JACOBIANS:
             raise TorchhandError(f"jacobians: expected one of {_JACOBIANS}, got {jacobians!r}")
+        device_type = pose.device.type if isinstance(pose, torch.Tensor) else "cpu"
+        autocast = torch.is_autocast_enabled(device_type)
+        if autocast and isinstance(pose, torch.Tensor) and pose.dtype in (torch.float16, torch.bfloat16):
+            pose = pose.to(self.dtype)
         if check:
             self._check_pose(pose)
         lead = pose.shape[:-1]
-        st = self._flat_state(pose.reshape(-1, NUM_PARAMS), jacobians, analytical_grad)
+        if autocast:
+            with torch.autocast(device_type, enabled=False):
+                st = self._flat_state(pose.reshape(-1, NUM_PARAMS), jacobians, analytical_grad)
+        else:
+            st = self._flat_state(pose.reshape(-1, NUM_PARAMS), jacobians, analytical_grad)
         return st if len(lead) == 1 else st.reshape(*lead)
 
     def _flat_state(self, pose: torch.Tensor, jacobians: str, analytical_grad: bool) -> HandState:
         K, J = NUM_SEGMENTS, NUM_KEYPOINTS
-        T_chain = self.chain.forward(pose[:, JOINTS], analytical_grad=analytical_grad)  # (B, F, 4, 4)
+        if self.learnable_shape:
+            g = self.geometry()
+            offsets, means_local, covs_local = g.chain_offsets, g.segment_means_local, g.segment_covariances_local
+        else:
+            offsets = self.chain_offsets
+            means_local, covs_local = self.segment_means_local, self.segment_covariances_local
+        if self.backend == "native":
+            T_chain = self.chain.forward(pose[:, JOINTS], backend="native", offsets=offsets)  # (B, F, 4, 4)
+        else:
+            T_chain = self.chain.forward(pose[:, JOINTS], analytical_grad=analytical_grad, backend="pk")
         T_palm = palm_transform(pose)[:, None]
         T_all = T_palm @ T_chain[:, self._frames]
         T_seg, T_kp, T_j = T_all[:, :K], T_all[:, K : K + J], T_all[:, K + J :]
         R = T_seg[..., :3, :3]
-        means = (R @ self.segment_means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
-        covs = None if jacobians == "segments" else R @ self.segment_covariances_local @ R.transpose(-1, -2)
+        means = (R @ means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
+        covs = None if jacobians == "segments" else R @ covs_local @ R.transpose(-1, -2)
         keypoints = T_kp[..., :3, 3]
         st = HandState(T_seg, means, covs, keypoints)
         if jacobians == "none":

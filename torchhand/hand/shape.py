@@ -24,7 +24,7 @@ from torchhand.atomic import atomic_write_text
 from torchhand.errors import ModelError, NonFiniteError, ShapeError
 from torchhand.layout import DIGITS, KEYPOINT_NAMES, NUM_KEYPOINTS, PHALANGES
 
-__all__ = ["HandShape", "SHAPE_VECTOR_SIZE", "joint_limits_deg", "rpy_to_matrix"]
+__all__ = ["HandShape", "SHAPE_VECTOR_SIZE", "joint_limits_deg", "rpy_to_matrix", "shape_geometry"]
 
 _DEG = math.pi / 180.0
 # Joint limits in degrees (see assets/README.md for the sources).
@@ -385,6 +385,82 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 _CYL_ALONG_Y = (-math.pi / 2, 0.0, 0.0)  # URDF cylinders run along z; this turns z onto the segment's y
+
+
+def _rpy_matrix_torch(rpy):
+    """:func:`rpy_to_matrix` on a tensor ``(3,)`` (differentiable): ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    import torch
+
+    c, s = torch.cos(rpy), torch.sin(rpy)
+    o, one = torch.zeros_like(rpy[0]), torch.ones_like(rpy[0])
+
+    def mat(*rows):
+        return torch.stack([torch.stack(r) for r in rows])
+
+    Rx = mat((one, o, o), (o, c[0], -s[0]), (o, s[0], c[0]))
+    Ry = mat((c[1], o, s[1]), (o, one, o), (-s[1], o, c[1]))
+    Rz = mat((c[2], -s[2], o), (s[2], c[2], o), (o, o, one))
+    return Rz @ Ry @ Rx
+
+
+def shape_geometry(vector, side: str = "right"):
+    """The URDF's geometry as differentiable tensors of a shape vector ``(52,)`` (:meth:`HandShape.to_vector`).
+
+    The same hand :meth:`HandShape.to_urdf` writes, link for link, without the rounding of the URDF text (about
+    1e-6 relative): keep the two in step when the URDF changes (``tests/test_shape.py`` compares them).
+
+    Returns:
+        ``(offsets, cylinders)``: ``offsets`` maps each child link to the ``(4, 4)`` origin of the joint that
+        ends in it, in its parent's frame; ``cylinders`` lists ``(segment link, centre (3,), R (3, 3), radius (),
+        length ())`` in the link's frame (the cylinder runs along ``R``'s z axis), per segment in
+        :data:`~torchhand.layout.SEGMENT_NAMES` order and in each link in the URDF's order. Dtype and device
+        follow ``vector``.
+    """
+    import torch
+
+    if side not in ("right", "left"):
+        raise ModelError(f"shape_geometry: side must be 'right' or 'left', got {side!r}")
+    v = vector
+    L = v[:15].reshape(5, 3)
+    r = v[15:30].reshape(5, 3)
+    bases = v[30:45].reshape(5, 3)
+    rpy, wrist, palm_radius = v[45:48], v[48:51], v[51]
+    o = torch.zeros_like(v[0])
+    eye = torch.eye(3, dtype=v.dtype, device=v.device)
+    M = torch.diag(v.new_tensor([-1.0, 1.0, 1.0])) if side == "left" else eye
+    cyl_R = M @ v.new_tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) @ M  # Rx(-pi/2), exactly
+    bottom = v.new_tensor([[0.0, 0.0, 0.0, 1.0]])
+
+    def origin(xyz, R=None):
+        R = eye if R is None else M @ R @ M
+        return torch.cat([torch.cat([R, (M @ xyz)[:, None]], 1), bottom], 0)
+
+    def along_y(y):
+        return torch.stack([o, y, o])
+
+    offsets = {"wrist": origin(wrist)}
+    cylinders = []
+    for b in bases[1:]:
+        length = b[1] - wrist[1]
+        cylinders.append(("palm", M @ torch.stack([b[0], wrist[1] + length / 2, b[2]]), cyl_R, palm_radius, length))
+    for d, digit in enumerate(DIGITS):
+        seg = [f"{digit}_{p}" for p in PHALANGES]
+        if digit == "thumb":
+            offsets["thumb_cmc"] = origin(bases[0], _rpy_matrix_torch(rpy))
+            offsets[seg[0]] = origin(along_y(o))
+            offsets["thumb_mcp"] = origin(along_y(L[d, 0]))
+            offsets[seg[1]] = origin(along_y(o))
+        else:
+            offsets[f"{digit}_knuckle"] = origin(bases[d])
+            offsets[seg[0]] = origin(along_y(o))
+            offsets[seg[1]] = origin(along_y(L[d, 0]))
+        offsets[seg[2]] = origin(along_y(L[d, 1]))
+        offsets[f"{digit}_tip"] = origin(along_y(L[d, 2]))
+        for i in range(3):
+            cylinders.append((seg[i], M @ along_y(L[d, i] / 2), cyl_R, r[d, i], L[d, i]))
+    order = {name: k for k, name in enumerate(("palm",) + tuple(f"{d}_{p}" for d in DIGITS for p in PHALANGES))}
+    cylinders.sort(key=lambda c: order[c[0]])  # stable: palm first, then each digit's segments
+    return offsets, cylinders
 
 
 class _UrdfWriter:

@@ -3,8 +3,9 @@
 A URDF is parsed twice: by pytorch-kinematics (the chain whose forward kinematics we run) and here (the joint
 axes, limits and the solid geometry of each segment, which pytorch-kinematics does not expose).
 :class:`KinematicChain` is the only place that touches pytorch-kinematics: it keeps the fixed joint offsets in
-float64 (pytorch-kinematics 0.10 rounds them through float32 while parsing), moves with ``.to()``, and turns
-the chain's frames-first output into the package's batch-first layout.
+float64 (pytorch-kinematics 0.10 rounds them through float32 while parsing), moves with ``.to()``, reads the
+chain's topology for the plain-tensor forward kinematics (:func:`torchhand.hand.kinematics.chain_transforms`,
+the default) and turns the frames-first output into the package's batch-first layout.
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ import pytorch_kinematics as pk
 import torch
 
 from torchhand.errors import ModelError
+from torchhand.hand.kinematics import chain_transforms
 from torchhand.hand.shape import rpy_to_matrix
 from torchhand.layout import JOINT_NAMES, KEYPOINT_FRAMES, NUM_SEGMENTS, SEGMENT_NAMES
 
-__all__ = ["Primitive", "HandDescription", "KinematicChain", "parse_urdf"]
+__all__ = ["BACKENDS", "Primitive", "HandDescription", "KinematicChain", "parse_urdf"]
 
 
 @dataclass(frozen=True)
@@ -193,7 +195,7 @@ def parse_urdf(text: str) -> tuple[HandDescription, KinematicChain]:
             f"URDF: joints must appear in the order {list(JOINT_NAMES)}, "
             f"pytorch-kinematics read {chain.get_joint_parameter_names()}"
         )
-    kin = KinematicChain(chain, _float64_offsets(chain, origin_of_link))
+    kin = KinematicChain(chain, _float64_offsets(chain, origin_of_link), torch.as_tensor(np.stack(axes)))
     desc = HandDescription(
         urdf=text,
         name=root.get("name", "hand"),
@@ -225,22 +227,67 @@ def _float64_offsets(chain: pk.Chain, origin_of_link: dict[str, np.ndarray]) -> 
     return offsets
 
 
+#: the forward kinematics :class:`KinematicChain` runs: ``"native"``
+#: (:func:`torchhand.hand.kinematics.chain_transforms`, plain tensor operations) or ``"pk"`` (pytorch-kinematics'
+#: ``forward_kinematics_tensor``)
+BACKENDS = ("native", "pk")
+
+
 class KinematicChain:
     """A pytorch-kinematics chain with float64 joint offsets, ``.to()`` and batch-first forward kinematics.
+
+    pytorch-kinematics parses the URDF; the chain's topology (frame names, parents, the joint of each frame,
+    levels by depth) is read from it once, as plain Python tuples, and :meth:`forward` computes the frames with
+    :func:`~torchhand.hand.kinematics.chain_transforms` (``backend="native"``, what :class:`HandModel` uses by
+    default: it compiles with ``fullgraph=True``, goes through ``vmap``/``jacrev`` and has exact second
+    derivatives) or with pytorch-kinematics' own kernel (``backend="pk"``, this adapter's default, whose analytic
+    backward supports no double backward). Both give bit-identical transforms.
 
     Args:
         chain: the parsed ``pytorch_kinematics.Chain``.
         offsets: ``(F, 4, 4)`` float64 fixed offsets of its frames (:func:`parse_urdf` computes them).
+        axes: ``(21, 3)`` joint axes (the URDF's, in float64); default: the chain's.
     """
 
-    def __init__(self, chain: pk.Chain, offsets: torch.Tensor):
+    def __init__(self, chain: pk.Chain, offsets: torch.Tensor, axes: torch.Tensor | None = None):
         self.pk_chain = chain
+        F = chain._num_frames
+        #: frame names in output order
+        self.frame_names: tuple[str, ...] = tuple(chain.idx_to_frame[i] for i in range(F))
+        #: per frame the index of its parent frame (-1 for the root)
+        self.parent: tuple[int, ...] = tuple(int(i) for i in chain._direct_parent_idx.tolist())
+        kinds = chain.joint_type_indices.tolist()
+        if any(k not in (0, 1) for k in kinds):
+            raise ModelError("URDF: only revolute and fixed joints are supported")
+        #: per frame whether a revolute joint moves it, and that joint's index (0 for fixed frames)
+        self.revolute: tuple[bool, ...] = tuple(k == 1 for k in kinds)
+        self.frame_joint: tuple[int, ...] = tuple(int(i) for i in chain._joint_indices_clamped.tolist())
+        #: frame indices by depth, the root first
+        self.levels: tuple[tuple[int, ...], ...] = tuple(tuple(int(i) for i in l.tolist()) for l in chain._bfs_levels)
         self._offsets = offsets.to(torch.float64)
+        self._axes = (chain.axes if axes is None else axes).detach().to("cpu", torch.float64)
         self._sync_offsets()
 
     def _sync_offsets(self) -> None:
         # re-derived from the float64 copy on every move, so float32 -> float64 keeps no float32 rounding
-        self.pk_chain._static_offsets = self._offsets.to(self.pk_chain.device, self.pk_chain.dtype)
+        device, dtype = self.pk_chain.device, self.pk_chain.dtype
+        self.pk_chain._static_offsets = self._offsets.to(device, dtype)
+        self.offsets = self.pk_chain._static_offsets
+        self.axes = self._axes.to(device, dtype)
+        self.pk_chain.axes = self.axes
+        self.is_revolute = torch.tensor(self.revolute, device=device)
+
+    def set_offsets(self, offsets: torch.Tensor, axes: torch.Tensor | None = None) -> None:
+        """Replace the fixed offsets ``(F, 4, 4)`` and the joint axes ``(21, 3)`` (kept in float64, used by both
+        backends)."""
+        if tuple(offsets.shape) != tuple(self._offsets.shape):
+            raise ModelError(f"chain offsets: expected shape {tuple(self._offsets.shape)}, got {tuple(offsets.shape)}")
+        self._offsets = offsets.detach().to("cpu", torch.float64)
+        if axes is not None:
+            if tuple(axes.shape) != tuple(self._axes.shape):
+                raise ModelError(f"chain axes: expected shape {tuple(self._axes.shape)}, got {tuple(axes.shape)}")
+            self._axes = axes.detach().to("cpu", torch.float64)
+        self._sync_offsets()
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> KinematicChain:
         """Move the chain (in place, like ``pytorch_kinematics.Chain.to``) and return it."""
@@ -256,13 +303,47 @@ class KinematicChain:
     def device(self) -> torch.device:
         return torch.device(self.pk_chain.device)
 
+    @property
+    def num_frames(self) -> int:
+        return len(self.frame_names)
+
     def frame_index(self, name: str) -> int:
         """Index of frame ``name`` in the output of :meth:`forward`."""
         return self.pk_chain.frame_to_idx[name]
 
-    def forward(self, theta: torch.Tensor, analytical_grad: bool = True) -> torch.Tensor:
+    def forward(
+        self,
+        theta: torch.Tensor,
+        analytical_grad: bool = True,
+        backend: str = "pk",
+        offsets: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Transforms ``T_palm_frame (B, F, 4, 4)`` of every frame for joint angles ``theta (B, 21)``.
 
-        pytorch-kinematics returns ``(F, B, 4, 4)``; this is the one place that converts to batch first.
+        Args:
+            theta: ``(B, 21)`` in the chain's dtype and on its device.
+            analytical_grad: ``backend="pk"`` only: pytorch-kinematics' analytic backward (``False``: autograd
+                through its forward). The native kernel always differentiates by plain autograd.
+            backend: ``"pk"`` or ``"native"`` (:data:`BACKENDS`; the model passes its own).
+            offsets: ``(F, 4, 4)`` fixed offsets to use instead of the chain's (``"native"`` only: a hand whose
+                shape is a learnable parameter passes offsets that carry gradients).
+
+        Both backends compute frames first, ``(F, B, 4, 4)``; this is the one place that converts to batch first.
         """
-        return self.pk_chain.forward_kinematics_tensor(theta, analytical_grad=analytical_grad).transpose(0, 1)
+        if backend == "native":
+            T = chain_transforms(
+                theta,
+                self.axes,
+                self.offsets if offsets is None else offsets,
+                self.is_revolute,
+                self.frame_joint,
+                self.parent,
+                self.levels,
+            )
+        elif backend == "pk":
+            if offsets is not None:
+                raise ModelError("KinematicChain.forward: offsets= needs backend='native'")
+            T = self.pk_chain.forward_kinematics_tensor(theta, analytical_grad=analytical_grad)
+        else:
+            raise ModelError(f"KinematicChain.forward: backend must be one of {BACKENDS}, got {backend!r}")
+        return T.transpose(0, 1)
