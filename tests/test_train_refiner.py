@@ -98,6 +98,9 @@ def test_quick_run_end_to_end(tmp_path, monkeypatch, capsys):
     png = (out / "train_refiner.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(out.glob(".*tmp-*"))  # atomic writes leave no temporary file
+    saved = torch.load(out / "networks.pt", weights_only=True)
+    net = T.PosePointNet(HandModel(), width=saved["config"]["width"], hypotheses=saved["config"]["hypotheses"])
+    net.load_state_dict(saved["self_supervised"]["network"])
     res, hist = payload["results"], payload["history"]
     n = payload["config"]["test_samples"]
     for key, _ in T.VARIANTS:

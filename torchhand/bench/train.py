@@ -565,8 +565,10 @@ def plot(payload: dict, path: str | Path) -> Path:
 
 
 def run(config: TrainConfig, log=print) -> dict:
-    """Generate, train both networks, refine, score; writes ``results.json`` and ``train_refiner.png`` into
-    ``config.out`` (atomically) and returns the payload (``results``, ``targets``, ``history``, ``timing_s``)."""
+    """Generate, train both networks, refine, score; writes ``results.json``, ``train_refiner.png`` and
+    ``networks.pt`` (both networks' state_dicts and their test poses, network and refined) into ``config.out``
+    (atomically) and returns the payload (``results``, ``targets``, ``history``, ``timing_s``)."""
+    from torchhand.atomic import atomic_path
     from torchhand.bench.timing import machine_info, write_json
 
     if config.threads is not None:
@@ -585,7 +587,7 @@ def run(config: TrainConfig, log=print) -> dict:
     timing["load"] = time.perf_counter() - t
     log(f"data: {train['q'].shape[0]} training and {test['q'].shape[0]} test samples ({timing['generate']:.0f} s "
         f"to generate, {timing['load']:.0f} s to read)")  # fmt: skip
-    results, history = {}, {}
+    results, history, saved = {}, {}, {"config": dataclasses.asdict(config)}
     for key, supervised in (("supervised", True), ("self_supervised", False)):
         net, hist = train_network(model, train, test, config, supervised, log=log)
         timing[f"train_{key}"] = hist.seconds
@@ -593,6 +595,7 @@ def run(config: TrainConfig, log=print) -> dict:
         pose = predict(model, net, test, config)
         results[key] = _summary(frame_errors(model, pose, test["keypoints"]))
         refined, conv, iters, seconds, name = refine(model, full["points"], full["mask"], pose, config.refine_batch)
+        saved[key] = {"network": net.state_dict(), "pose": pose, "refined_pose": refined, "converged": conv}
         timing[f"refine_{key}"] = seconds
         results[f"{key}_refined"] = _summary(frame_errors(model, refined, test["keypoints"]), conv, iters)
         log(f"{key}: network {results[key]['mean_mm']:.2f} mm, + refiner {results[f'{key}_refined']['mean_mm']:.2f} mm "
@@ -609,6 +612,8 @@ def run(config: TrainConfig, log=print) -> dict:
         "timing_s": timing,
     }
     out = Path(config.out)
+    with atomic_path(out / "networks.pt") as tmp:  # loads with torch.load(..., weights_only=True)
+        torch.save(saved, tmp)
     write_json(out / "results.json", payload)
     plot(payload, out / "train_refiner.png")
     return payload
