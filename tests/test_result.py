@@ -35,7 +35,8 @@ def test_result_round_trip(tmp_path):
     assert back["attrs"] == attrs
     with h5py.File(tmp_path / "r.h5") as f:
         assert f.attrs["format"] == "torchhand.result" and f["pose"].chunks == (1, 27)
-        assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged", "empty", "sparse"}
+        assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged", "empty", "sparse", "reinitialized",
+                          "health"}  # fmt: skip
 
 
 def test_result_of_a_real_track_call(tmp_path, model32):
@@ -125,3 +126,27 @@ def test_item3_old_result_files_without_flags_read_as_all_false(tmp_path):
         f.create_dataset("empty", data=np.zeros(3, np.int8))
     with pytest.raises(FileFormatError, match="/empty: expected dtype bool"):
         read_result(tmp_path / "r.h5")
+
+
+def test_result_files_store_health_and_reinitialized(tmp_path):
+    health = torch.tensor([[1.0, 0.5, -2.25, 0.75]], dtype=torch.float64)
+    reinit = torch.tensor([[False, False, True, False]])
+    res = one_sequence(4, health=health, reinitialized=reinit)
+    write_result(tmp_path / "r.h5", res, {"method": "m", "hand": "h"})
+    back = read_result(tmp_path / "r.h5")
+    assert back["health"].dtype == torch.float32 and torch.equal(back["health"], health[0].float())
+    assert back["reinitialized"].dtype == torch.bool and torch.equal(back["reinitialized"], reinit[0])
+    with pytest.raises(FileFormatError, match="health.*finite"):
+        write_result(
+            tmp_path / "bad.h5", one_sequence(4, health=torch.full((1, 4), float("nan"))), {"method": "m", "hand": "h"}
+        )
+    with pytest.raises(FileFormatError, match="health.*T = 4"):
+        write_result(tmp_path / "bad.h5", one_sequence(4, health=torch.ones(1, 3)), {"method": "m", "hand": "h"})
+    with pytest.raises(FileFormatError, match="reinitialized.*bool"):
+        write_result(tmp_path / "bad.h5", one_sequence(4, reinitialized=torch.ones(1, 4)), {"method": "m", "hand": "h"})
+    # a file written before health and reinitialized existed: health all 1, nothing re-initialised
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        del f["health"], f["reinitialized"]
+    back = read_result(tmp_path / "r.h5")
+    assert torch.equal(back["health"], torch.ones(4)) and not back["reinitialized"].any()
+    assert listing(tmp_path) == ["r.h5"]

@@ -103,3 +103,56 @@ def test_wave_end_to_end(method):
     err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert err.mean() < (0.002 if method == "exact" else 0.003)
     assert err.max() < 0.005
+
+
+#: a small multi-start for the tracker tests
+_TINY = dict(modes=("open", "relaxed"), spread_deg=(), uniform=4, screen_keep=12, keep=3, finalists=1)
+
+
+def _wave_frames(model, frames=4, voxel_size=0.005):
+    gt = motions.wave(model, 50)[:frames].clone()
+    gt[:, PALM_T] += gt.new_tensor([0.1, 0.0, 0.4])
+    pts, mask, _ = fill_frames(model, gt, voxel_size)
+    return gt, pts, mask
+
+
+def test_track_init_auto_matches_the_true_start(model):
+    from torchhand.estimate.initialize import InitConfig
+
+    gt, pts, mask = _wave_frames(model, 3)
+    ref = track(model, pts[None], mask[None], init_pose=gt[:1])
+    res = track(model, pts[None], mask[None], init="auto", init_config=InitConfig(**_TINY))
+    err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    err_ref = (ref.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    assert (err < 3e-3).all() and (err - err_ref).abs().max() < 1e-3
+    assert res.health.shape == res.reinitialized.shape == (1, 3) and not res.reinitialized.any()
+    assert (res.health > 0).all()
+
+
+def test_track_recovers_after_a_jump(model):
+    from torchhand.estimate.initialize import InitConfig
+
+    gt, pts, mask = _wave_frames(model, 5)
+    gt[3:, 0] += 0.10  # the hand jumps 10 cm and turns over between frames 2 and 3
+    turn = gt.new_tensor([[2.5, 0.0, 0.0]]).expand(2, 3)
+    gt[3:, PALM_R] = so3.log(so3.exp(turn) @ so3.exp(gt[3:, PALM_R]))
+    pts, mask, _ = fill_frames(model, gt, 0.005)
+    kw = dict(init_pose=gt[:1], init_config=InitConfig(**_TINY))
+    lost = track(model, pts[None], mask[None], **kw)
+    err_lost = (lost.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    assert err_lost[3] > 0.01 and lost.health[0, 3] < 0  # judged lost, not re-initialised
+    assert not lost.reinitialized.any()
+    res = track(model, pts[None], mask[None], recover=True, **kw)
+    err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    assert res.reinitialized[0].tolist() == [False, False, False, True, False]
+    assert (err < 3e-3).all() and res.health[0, 3] >= 0
+
+
+def test_track_init_errors(model):
+    gt, pts, mask = _wave_frames(model, 1)
+    with pytest.raises(ValueError, match="exactly one"):
+        track(model, pts[None], mask[None], init_pose=gt[:1], init="auto")
+    with pytest.raises(ValueError, match="exactly one"):
+        track(model, pts[None], mask[None])
+    with pytest.raises(ValueError, match="init"):
+        track(model, pts[None], mask[None], init="given")

@@ -3,10 +3,12 @@
 Format: root attributes ``format = "torchhand.result"``, ``version = 1``, ``method`` and ``hand`` (strings) plus any
 extra string or number attributes; datasets ``/pose (T, 27)``, ``/keypoints (T, 21, 3)``, ``/loglik (T,)``
 (float32), ``/iterations (T,)`` int32, ``/converged (T,)`` bool, ``/empty (T,)`` bool (the frame had no voxels: its
-pose is the previous frame's, not an estimate) and ``/sparse (T,)`` bool (far fewer voxels than the hand predicts),
-chunked one frame per chunk and compressed like a sequence file. ``/empty`` and ``/sparse`` are optional on reading:
-files written before they existed read as all False. Checks, errors and atomic writes as for sequence files
-(:mod:`torchhand.data.sequence`).
+pose is the previous frame's, not an estimate), ``/sparse (T,)`` bool (far fewer voxels than the hand predicts),
+``/health (T,)`` float32 (the tracker's health score, :mod:`torchhand.estimate.health`: below 0 the frame was judged
+lost; 1 for a frame not judged) and ``/reinitialized (T,)`` bool (the frame was re-initialised after being judged
+lost), chunked one frame per chunk and compressed like a sequence file. ``/empty``, ``/sparse``, ``/health`` and
+``/reinitialized`` are optional on reading: files written before they existed read as all False (health all 1).
+Checks, errors and atomic writes as for sequence files (:mod:`torchhand.data.sequence`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,11 @@ RESULT_FORMAT = "torchhand.result"
 
 _RESERVED = ("format", "version")
 _DATASETS = ("pose", "keypoints", "loglik", "iterations", "converged")
-_FLAGS = ("empty", "sparse")  # optional: all False when the result has none (writing) or the file none (reading)
+_FLAGS = (
+    "empty",
+    "sparse",
+    "reinitialized",
+)  # optional: all False when the result (writing) or file (reading) has none
 
 
 class TrackedSequence(Protocol):
@@ -38,8 +44,10 @@ class TrackedSequence(Protocol):
     loglik: torch.Tensor
     iterations: torch.Tensor
     converged: torch.Tensor
-    empty: torch.Tensor  # optional, like sparse: stored as all False when absent
+    empty: torch.Tensor  # optional, like sparse and reinitialized: stored as all False when absent
     sparse: torch.Tensor
+    reinitialized: torch.Tensor
+    health: torch.Tensor  # optional: stored as all 1 when absent
 
 
 def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[str, hdf5.Attr]) -> None:
@@ -50,7 +58,8 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
             ``track(...).sequence(s)``), on any device: ``pose (1, T, 27)``, ``keypoints (1, T, 21, 3)``,
             ``loglik (1, T)`` (no NaN; -inf is allowed for a failed frame), ``iterations (1, T)`` integer counts
             (stored as int32), ``converged (1, T)`` bool, and when it has them ``empty (1, T)`` and ``sparse (1, T)``
-            bool (stored as all False when absent). Its other fields are not stored.
+            bool, ``reinitialized (1, T)`` bool (all three stored as all False when absent) and ``health (1, T)``
+            (finite; stored as float32, all 1 when absent). Its other fields are not stored.
         attrs: must hold ``method`` and ``hand`` (strings); other string or number entries are stored too.
 
     Raises:
@@ -100,6 +109,16 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         if flag.ndim < 1 or flag.shape[0] != 1:
             raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got {name} of shape {flag.shape}")
         data[name] = hdf5.check_array(where, name, flag[0], ("T",), "bool", sz)
+    health = getattr(result, "health", None)
+    if health is None:
+        data["health"] = np.ones(sz["T"], dtype=np.float32)
+    else:
+        if not isinstance(health, torch.Tensor | np.ndarray):
+            raise FileFormatError(f"{where}: result.health: expected a tensor, got {type(health).__name__}")
+        h = hdf5.as_numpy(health)
+        if h.ndim < 1 or h.shape[0] != 1:
+            raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got health of shape {h.shape}")
+        data["health"] = hdf5.check_array(where, "health", h[0], ("T",), "float", sz).astype(np.float32)
     if not isinstance(attrs, dict):
         raise FileFormatError(f"{where}: attrs: expected a dict, got {type(attrs).__name__}")
     extra = hdf5.check_attrs(where, attrs, _RESERVED)
@@ -111,7 +130,7 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         f.attrs["version"] = hdf5.FORMAT_VERSION
         for k, v in extra.items():
             f.attrs[k] = v
-        for k in _DATASETS + _FLAGS:
+        for k in _DATASETS + _FLAGS + ("health",):
             hdf5.create_dataset(f, k, data[k], per_frame=True)
 
 
@@ -120,8 +139,9 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
 
     Returns:
         ``{"pose": (T, 27), "keypoints": (T, 21, 3), "loglik": (T,), "iterations": (T,) int32,
-        "converged": (T,) bool, "empty": (T,) bool, "sparse": (T,) bool, "attrs": dict}``; tensors on the CPU;
-        ``empty`` and ``sparse`` all False for a file without them; ``attrs`` holds ``method``, ``hand`` and the
+        "converged": (T,) bool, "empty": (T,) bool, "sparse": (T,) bool, "reinitialized": (T,) bool,
+        "health": (T,) float32, "attrs": dict}``; tensors on the CPU; ``empty``, ``sparse`` and ``reinitialized``
+        all False and ``health`` all 1 for a file without them; ``attrs`` holds ``method``, ``hand`` and the
         extra attributes (not ``format`` and ``version``).
 
     Raises:
@@ -151,11 +171,17 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
             else:
                 hdf5.check_stored(where, ds, ("T",), np.bool_, sz)
                 out[name] = ds[()]
+        ds = hdf5.get_dataset(where, f, "health", required=False)
+        if ds is None:
+            out["health"] = np.ones(sz["T"], dtype=np.float32)
+        else:
+            hdf5.check_stored(where, ds, ("T",), np.float32, sz)
+            out["health"] = ds[()]
         attrs = {k: hdf5.attr_value(v) for k, v in f.attrs.items() if k not in _RESERVED}
     for k in ("method", "hand"):
         if not isinstance(attrs.get(k), str):
             raise FileFormatError(f"{where}: root attribute {k!r} is missing or not a string")
-    for name in ("pose", "keypoints"):
+    for name in ("pose", "keypoints", "health"):
         hdf5.check_values(where, name, out[name])
     if np.isnan(out["loglik"]).any():
         raise FileFormatError(f"{where}: /loglik: expected no NaN, got {int(np.isnan(out['loglik']).sum())}")

@@ -11,6 +11,8 @@ from tqdm.auto import tqdm
 from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
+from torchhand.estimate.initialize import InitConfig, initialize
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
 
@@ -20,7 +22,10 @@ __all__ = ["TrackResult", "track", "predict_constant_velocity", "sequence_offset
 @dataclass
 class TrackResult:
     """Per-frame results, each ``(S, T, ...)``: pose ``(S, T, 27)``, keypoints ``(S, T, 21, 3)``, loglik,
-    iterations, converged, empty and sparse flags ``(S, T)``, mixing weights ``(S, T, K)``.
+    iterations, converged, empty and sparse flags ``(S, T)``, mixing weights ``(S, T, K)``, the health score
+    ``(S, T)`` (:mod:`torchhand.estimate.health`: below 0 the frame was judged lost) and ``reinitialized (S, T)``
+    bool (the frame was judged lost and re-initialised, its pose the better of the tracked fit and the
+    re-initialisation; frame 0 of ``init="auto"`` is not counted).
 
     ``empty``: the frame has no voxels. ``sparse``: it has voxels, but far fewer than the hand's volume predicts
     (``ECMConfig.sparse_fraction``, see :class:`~torchhand.estimate.ecm.ECMInfo`); an empty frame is not sparse.
@@ -35,6 +40,8 @@ class TrackResult:
     empty: torch.Tensor
     sparse: torch.Tensor
     weights: torch.Tensor
+    health: torch.Tensor
+    reinitialized: torch.Tensor
 
     def sequence(self, s: int) -> TrackResult:
         """The result of sequence ``s`` alone (leading dim kept as 1)."""
@@ -94,6 +101,10 @@ def track(
     config: ECMConfig | None = None,
     velocity: bool = True,
     progress: bool = False,
+    init: str | None = None,
+    init_config: InitConfig | None = None,
+    recover: bool = False,
+    health: HealthConfig | None = None,
 ) -> TrackResult:
     """Track S sequences of T voxel frames together.
 
@@ -103,9 +114,17 @@ def track(
             False), which keep the previous pose and are flagged; ``N = 0`` makes every frame empty.
         init_pose: ``(S, 27)`` pose of frame 0's start; or init_keypoints: ``(S, 21, 3)``, fitted by
             :meth:`HandModel.fit_keypoints`. Either is cast to the model's dtype.
+        init: ``"auto"`` instead of either: each sequence's first frame with voxels is fitted without a start by
+            :func:`~torchhand.estimate.initialize.initialize` (with ``init_config``; its final ECM settings are
+            ``config``), and tracking goes on from there.
         config: the ECM settings. velocity: start each frame from a constant-velocity prediction of the two
             previous poses (``False``: from the previous pose, the paper's warm start). progress: show a progress
             bar over frames.
+        recover: re-initialise a frame judged lost (health score below 0, :mod:`torchhand.estimate.health` with
+            ``health``): :func:`~torchhand.estimate.initialize.initialize` with the motion prediction as one of its
+            hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next frame
+            starts from it without a velocity. Off by default (the health score is computed anyway); the check
+            reads one flag per frame from the device.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
@@ -121,14 +140,17 @@ def track(
     S, T = points.shape[:2]
     if T == 0:
         raise ShapeError(f"points: expected at least one frame, got shape {tuple(points.shape)}")
-    if (init_pose is None) == (init_keypoints is None):
-        raise ValueError("track: give exactly one of init_pose (S, 27) or init_keypoints (S, 21, 3)")
+    if init not in (None, "auto"):
+        raise ValueError(f"track: init: expected None or 'auto', got {init!r}")
+    given = (init_pose is not None) + (init_keypoints is not None) + (init is not None)
+    if given != 1:
+        raise ValueError("track: give exactly one of init_pose (S, 27), init_keypoints (S, 21, 3) or init='auto'")
     if init_pose is not None:
         check_tensor(init_pose, f"S {NUM_PARAMS}", "init_pose")
         if init_pose.shape[0] != S:
             raise ShapeError(f"init_pose: expected {S} poses (one per sequence), got {init_pose.shape[0]}")
         check_same_device(init_pose, model.lower, names=("init_pose", "model"))
-    else:
+    elif init_keypoints is not None:
         check_tensor(init_keypoints, f"S {NUM_KEYPOINTS} 3", "init_keypoints")
         if init_keypoints.shape[0] != S:
             raise ShapeError(f"init_keypoints: expected {S} sets, got {init_keypoints.shape[0]}")
@@ -136,29 +158,46 @@ def track(
     # track near the origin: every frame shifted by its sequence's offset (frame by frame, no copy of the whole
     # sequence), added back to the results at the end
     offset = sequence_offset(points, mask)  # (S, 3)
-    if init_pose is not None:
-        pose = model.clamp(init_pose.to(model.dtype))
-        pose[:, PALM_T] = pose[:, PALM_T] - offset
-    else:
-        pose = model.fit_keypoints(init_keypoints.to(model.dtype) - offset[:, None])
     config = config or ECMConfig()
     if config.voxel_size is None:
         # the voxel spacing is a property of the sequence: estimate it once, from its first frame with voxels
         config = dataclasses.replace(config, voxel_size=sequence_voxel_size(points, mask))
+    init_config = dataclasses.replace(init_config or InitConfig(), ecm=config)
+    if init_pose is not None:
+        pose = model.clamp(init_pose.to(model.dtype))
+        pose[:, PALM_T] = pose[:, PALM_T] - offset
+    elif init_keypoints is not None:
+        pose = model.fit_keypoints(init_keypoints.to(model.dtype) - offset[:, None])
+    else:
+        first_pts, first_mask = _first_frames(points, mask)
+        pose, _, _ = initialize(model, first_pts - offset[:, None], first_mask, init_config)
+    monitor = HealthMonitor(model, S, health)
     log_weights = None
     prev2 = None
-    out = {k: [] for k in ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights")}
+    keys = ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights", "health", "reinitialized")
+    out = {k: [] for k in keys}
     for t in tqdm(range(T), desc="tracking", unit="frame", disable=not progress, leave=False):
         start = pose
         if velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
-        new_pose, new_lw, info = ecm(model, points[:, t] - offset[:, None], mask[:, t], start, log_weights, config)
+        pts_t, mask_t = points[:, t] - offset[:, None], mask[:, t]
+        new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
         # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
         skip = info.empty | info.sparse
+        n_valid = mask_t.sum(-1)
+        h = monitor.check(pts_t, mask_t, new_pose, ~skip)
+        reinit = torch.zeros_like(skip)
+        if recover and bool(h.lost.any()):
+            new_pose, new_lw, info, h, reinit = _recover(
+                model, pts_t, mask_t, start, new_pose, new_lw, info, h, monitor, n_valid, ~skip, init_config
+            )
+        monitor.update(h, ~skip & ~h.lost)
         new_pose = torch.where(skip[:, None], pose, new_pose)
         if log_weights is not None:
             new_lw = torch.where(skip[:, None], log_weights, new_lw)
         prev2, pose, log_weights = pose, new_pose, new_lw
+        if recover and bool(reinit.any()):
+            prev2 = torch.where(reinit[:, None], pose, prev2)  # no velocity across a re-initialisation
         out["pose"].append(pose)
         out["loglik"].append(info.loglik)
         out["iterations"].append(info.iterations)
@@ -166,7 +205,42 @@ def track(
         out["empty"].append(info.empty)
         out["sparse"].append(info.sparse)
         out["weights"].append(info.weights)
+        out["health"].append(h.score)
+        out["reinitialized"].append(reinit)
     stacked = {k: torch.stack(v, 1) for k, v in out.items()}
     kp = model.keypoints(stacked["pose"]) + offset[:, None, None]
     stacked["pose"][..., PALM_T] += offset[:, None]
     return TrackResult(keypoints=kp, **stacked)
+
+
+def _recover(model, pts, mask, start, pose, log_weights, info, h: FrameHealth, monitor, n_valid, fitted, init_config):
+    """Re-initialise the lost frames of one time step (see :func:`track`); returns the pose, log weights, ECM info
+    and health with the adopted re-initialisations, and the flags ``(S,)`` of the frames re-initialised."""
+    lost = h.lost & fitted
+    idx = lost.nonzero().squeeze(1)
+    reinit = lost.clone()
+    if idx.numel() == 0:
+        return pose, log_weights, info, h, reinit
+    vs = init_config.ecm.voxel_size
+    if isinstance(vs, torch.Tensor) and vs.dim() == 1:
+        init_config = dataclasses.replace(init_config, ecm=dataclasses.replace(init_config.ecm, voxel_size=vs[idx]))
+    r_pose, r_score, r_info = initialize(model, pts[idx], mask[idx], init_config, extra=start[idx, None])
+    better = torch.zeros_like(lost)
+    better[idx] = r_score > info.loglik[idx]
+    sel = better[:, None]
+    pose = pose.clone()
+    pose[idx] = torch.where(sel[idx], r_pose, pose[idx])
+    r_lw = torch.log(r_info.ecm.weights.clamp(min=1e-30)).to(log_weights.dtype)
+    log_weights = log_weights.clone()
+    log_weights[idx] = torch.where(sel[idx], r_lw, log_weights[idx])
+    fields = {}
+    for f in dataclasses.fields(info):
+        v = getattr(info, f.name).clone()
+        rv = getattr(r_info.ecm, f.name)
+        if f.name == "iterations":
+            rv = rv + v[idx]  # both fits' iterations
+        v[idx] = torch.where(better[idx].reshape(-1, *([1] * (v.dim() - 1))), rv.to(v.dtype), v[idx])
+        fields[f.name] = v
+    info = type(info)(**fields)
+    h = monitor.check(pts, mask, pose, fitted)
+    return pose, log_weights, info, h, reinit
