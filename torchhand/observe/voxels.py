@@ -194,10 +194,17 @@ def fill_cylinders(
     vol = ext.prod(-1)
     total_vol = int(vol.sum())
     if B > 1 and total_vol > _DENSE_LIMIT:  # frames far apart or huge: fill groups of frames, then stack
-        group = (vol.cumsum(0) - 1) // _DENSE_LIMIT
+        groups: list[list[int]] = [[]]
+        acc = 0
+        for i, v in enumerate(vol.tolist()):  # consecutive frames within the budget (or one frame alone)
+            if groups[-1] and acc + v > _DENSE_LIMIT:
+                groups.append([])
+                acc = 0
+            groups[-1].append(i)
+            acc += v
         parts = []
-        for k in torch.unique(group).tolist():
-            rows = torch.nonzero(group == k).flatten()
+        for group in groups:
+            rows = torch.tensor(group, device=device)
             r_k = radius if radius.dim() == 1 else radius.index_select(0, rows)
             v_k = valid if valid is None or valid.dim() == 1 else valid.index_select(0, rows.to(valid.device))
             parts.append(fill_cylinders(start[rows], end[rows], r_k, labels, voxel_size, v_k, chunk_size))
