@@ -1,4 +1,5 @@
-"""Suite ``model``: keypoints, keypoints with their Jacobian, and batched inverse kinematics against batch size.
+"""Suite ``model``: keypoints, keypoints with their Jacobian, batched inverse kinematics against batch size, and
+eager against compiled keypoints and Gaussians.
 
 Workload per batch size ``B``: ``B`` random in-limit poses (CPU generator seeded with ``B``; palm translation
 std 0.1 m, rotation std 0.5 rad) moved to the device; timed :meth:`HandModel.keypoints`,
@@ -8,6 +9,14 @@ keypoint error, and the median error. Noisy IK (``fit_noisy_*``): :meth:`HandMod
 defaults (the palm placed by :meth:`HandModel.place_palm`) on the same keypoints plus Gaussian noise of
 ``keypoint_noise`` (3 mm; CPU generator seeded with ``B + 1``), which no pose fits exactly: its time, mean
 iterations, converged fraction and mean RMS residual.
+
+Eager against compiled (``compiled`` rows; left out of ``quick`` runs, whose budget a compilation exceeds): per
+batch size in ``compile_batches`` (64 and 256) and for :meth:`HandModel.keypoints` and
+:meth:`HandModel.gaussians`, in one run side by side, all with value checks off (the finiteness check reads
+data; ``torch.compile(fullgraph=True)`` needs it off): eager with the native chain (what the model runs), eager
+with pytorch-kinematics' kernel (``backend="pk"``), and ``torch.compile(fullgraph=True, dynamic=False)`` of the
+native model, compiled once per function and batch size (``compile_s``: the first call, compilation included),
+its largest deviation from eager and its speed-up.
 
 Targets (reported, not asserted; at ``B = 1024``): keypoints with their Jacobian <= 30 ms, ``fit_keypoints``
 <= 1 s, >= 95% of the targets fitted below 0.5 mm; noisy ``fit_keypoints`` <= 1 s with every set converged.
@@ -21,7 +30,8 @@ from typing import ClassVar
 import torch
 
 from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, print_table, print_targets
+from torchhand.bench.timing import check_device, measure, print_table, print_targets, timed_once
+from torchhand.errors import value_checks
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_R, PALM_T
@@ -34,11 +44,13 @@ TARGET_BATCH = 1024
 
 @dataclass
 class ModelBenchConfig(SuiteConfig):
-    """Settings of the ``model`` suite: ``batches`` (poses per call); ``palm_translation`` (m) and
+    """Settings of the ``model`` suite: ``batches`` (poses per call); ``compile_batches`` (poses per call of the
+    eager-against-compiled rows, none in ``quick`` runs); ``palm_translation`` (m) and
     ``palm_rotation`` (rad), the std of the random palm placement; ``keypoint_noise`` (m), the std of the noise
     on the noisy IK's keypoints."""
 
     batches: tuple[int, ...] = (1, 64, TARGET_BATCH)
+    compile_batches: tuple[int, ...] = (64, 256)
     palm_translation: float = 0.1
     palm_rotation: float = 0.5
     keypoint_noise: float = 0.003
@@ -46,7 +58,8 @@ class ModelBenchConfig(SuiteConfig):
     QUICK: ClassVar[dict] = {"batches": (1, 64)}
 
     def __post_init__(self) -> None:
-        check_positive(self, ints=("batches",), floats=("palm_translation", "palm_rotation", "keypoint_noise"))
+        ints = ("batches", "compile_batches") if self.compile_batches else ("batches",)  # () skips the compiled rows
+        check_positive(self, ints=ints, floats=("palm_translation", "palm_rotation", "keypoint_noise"))
 
 
 def _poses(model: HandModel, batch: int, config: ModelBenchConfig) -> torch.Tensor:
@@ -105,7 +118,42 @@ def run(config: ModelBenchConfig) -> dict:
         f"fit_keypoints_noisy_{TARGET_BATCH}_ms<=1000": None if big is None else big["fit_noisy_ms"] <= 1000,
         "fit_noisy_converged==1": None if big is None else big["fit_noisy_converged"] == 1.0,
     }
-    return {"dtype": str(model.dtype).removeprefix("torch."), "rows": rows, "targets": targets}
+    compiled = [] if config.quick else _compiled_rows(model, config, dev)
+    return {"dtype": str(model.dtype).removeprefix("torch."), "rows": rows, "compiled": compiled, "targets": targets}
+
+
+def _compiled_rows(model: HandModel, config: ModelBenchConfig, dev: torch.device) -> list[dict]:
+    """Eager (native and pytorch-kinematics chains) against ``torch.compile(fullgraph=True)``, value checks off."""
+    pk_model = HandModel(backend="pk").to(dev)
+    rows = []
+    with value_checks(False):
+        for B in config.compile_batches:
+            pose = _poses(model, B, config)
+            for name in ("keypoints", "gaussians"):
+                eager, eager_pk = getattr(model, name), getattr(pk_model, name)
+                fn = torch.compile(eager, fullgraph=True, dynamic=False)
+                out_c, t_compile = timed_once(lambda f=fn, p=pose: f(p), dev)
+                out_e, t_e = measure(lambda f=eager, p=pose: f(p), dev, config.timing)
+                _, t_pk = measure(lambda f=eager_pk, p=pose: f(p), dev, config.timing)
+                _, t_c = measure(lambda f=fn, p=pose: f(p), dev, config.timing)
+                outs_c = out_c if isinstance(out_c, tuple) else (out_c,)
+                outs_e = out_e if isinstance(out_e, tuple) else (out_e,)
+                rows.append(
+                    {
+                        "batch": B,
+                        "function": name,
+                        "eager_ms": t_e["median"] * 1e3,
+                        "eager_ms_iqr": t_e["iqr"] * 1e3,
+                        "eager_pk_ms": t_pk["median"] * 1e3,
+                        "compiled_ms": t_c["median"] * 1e3,
+                        "compiled_ms_iqr": t_c["iqr"] * 1e3,
+                        "speedup": t_e["median"] / t_c["median"],
+                        "compile_s": t_compile,
+                        "max_abs_diff": max((a - b).abs().max().item() for a, b in zip(outs_c, outs_e)),
+                        "repeats": min(t_e["repeats"], t_pk["repeats"], t_c["repeats"]),
+                    }
+                )
+    return rows
 
 
 def show(result: dict) -> None:
@@ -113,8 +161,12 @@ def show(result: dict) -> None:
             "ik_iters_mean", "ik_frac_below_0.5mm", "ik_err_mm_median", "fit_noisy_ms", "fit_noisy_iters_mean",
             "fit_noisy_converged", "fit_noisy_rms_mm"]  # fmt: skip
     print_table(result["rows"], cols, title=f"\nhand model ({result['dtype']}, medians per call)")
+    if result.get("compiled"):
+        cols = ["batch", "function", "eager_ms", "eager_pk_ms", "compiled_ms", "speedup", "compile_s", "max_abs_diff",
+                "repeats"]  # fmt: skip
+        print_table(result["compiled"], cols, title="\neager against torch.compile(fullgraph=True), value checks off")
     print_targets(result["targets"], f"targets (batch {TARGET_BATCH})")
 
 
-SUITE = Suite("model", "keypoints, their Jacobian and inverse kinematics against batch size",
+SUITE = Suite("model", "keypoints, their Jacobian and inverse kinematics against batch size; eager vs compiled",
               ModelBenchConfig, run, show)  # fmt: skip
