@@ -40,11 +40,12 @@ def log(R: torch.Tensor) -> torch.Tensor:
 
     The angle comes from ``atan2(|vee(R - R^T)| / 2, (tr R - 1) / 2)`` with a series near zero; where any angle
     exceeds about 150 degrees (the axis is then ill-conditioned in that formula), the batch goes through a unit
-    quaternion chosen by its largest component instead, which is stable for every angle including ``pi``.
+    quaternion chosen by its largest component instead, which is stable for every angle including ``pi``. Under
+    ``torch.compile`` the quaternion path is always taken (no data-dependent branch, so no graph break).
     """
     v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1)
-    if bool((c < -0.85).any()):
+    if torch.compiler.is_compiling() or bool((c < -0.85).any()):
         return _log_quaternion(R)
     s2 = 0.5 * v.norm(dim=-1)  # sin(angle)
     angle = torch.atan2(s2, c)
