@@ -17,6 +17,7 @@ from torchhand.bench import runner
 from torchhand.bench.accuracy import AccuracyBenchConfig
 from torchhand.bench.baseline import ChamferFit
 from torchhand.bench.ecm import EcmBenchConfig
+from torchhand.bench.init import InitBenchConfig
 from torchhand.bench.labels import LabelsBenchConfig
 from torchhand.bench.model import ModelBenchConfig
 from torchhand.bench.observe import ObserveBenchConfig
@@ -96,6 +97,9 @@ def tiny_run(tmp_path_factory):
                                       **common),
         "prior": PriorBenchConfig(samples=200, bins=10, **common),
         "labels": LabelsBenchConfig.for_device("cpu", quick=True, timing=TINY_TIMING, out_dir=str(out)),
+        "init": InitBenchConfig(frames=2, batch=2, voxel_size=0.006, hull_cameras=3, speed_repeats=1, seq_frames=3,
+                                random_motions=0, corrupt=(1, 1), side_frames=1, basin_frames=1,
+                                basin_angles=(0.0, 180.0), **common),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -241,6 +245,19 @@ def test_labels_suite(tiny_run):
     assert mv["keypoint_2d_error_px"] < 1e-2 and mv["in_image_in_silhouette"] >= 0.98
     assert mv["hull_holds_filled"] >= 0.99
     assert all(v == "not judged (quick settings)" for v in s["targets"].values()) and len(s["targets"]) == 5
+
+
+def test_init_suite(tiny_run):
+    res, out = tiny_run
+    s = res["suites"]["init"]
+    assert [r["voxels"] for r in s["single"]] == ["solids", "hull3"]
+    assert all(0 <= r["success_rate"] <= 1 for r in s["single"])
+    assert [r["batch"] for r in s["speed"]] == [1, 2] and all(r["frames_per_s"] > 0 for r in s["speed"])
+    assert {r["voxels"] for r in s["sequences"]} == {"solids", "hull3"}
+    assert [r["recover"] for r in s["recovery"]] == [True, False]
+    assert [r["true_side"] for r in s["side"]] == ["right", "left"]
+    assert [r["start_rot_err_deg"] for r in s["basin"]] == [0.0, 180.0]
+    assert (out / "bench_cpu_init_basin.png").stat().st_size > 0 and len(s["targets"]) == 8
 
 
 def test_prior_suite(tiny_run):

@@ -87,7 +87,7 @@ def test_track_without_the_start_it_needs(tmp_path, capsys):
     from torchhand.data import write_sequence
 
     write_sequence(tmp_path / "s.h5", dataclasses.replace(make_sequence(), pose=None, param_names=None))
-    assert main(["track", str(tmp_path / "s.h5"), "--out", str(tmp_path / "r.h5")]) == 1
+    assert main(["track", str(tmp_path / "s.h5"), "--out", str(tmp_path / "r.h5"), "--init", "pose"]) == 1
     err = capsys.readouterr().err
     why = "no /pose ground truth for init 'pose' (try init 'keypoints')"
     assert err == f"torchhand track: error: {tmp_path / 's.h5'}: {why}\n"

@@ -13,6 +13,7 @@ CHECKS = {
     "api": (r"mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
     "files": (r"carved: mean keypoint error ([0-9.]+) mm", 10.0),  # mm, a 4-camera hull of 96 px images
     "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
+    "init": (r"worst frame ([0-9.]+) mm", 10.0),  # mm, 2 prior poses of any orientation, 5 mm voxels
     "labels": (r"keypoint label error ([0-9.e+-]+) m", 1e-5),  # m, stored keypoints against the stored hand
 }
 

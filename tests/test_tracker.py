@@ -156,3 +156,30 @@ def test_track_init_errors(model):
         track(model, pts[None], mask[None])
     with pytest.raises(ValueError, match="init"):
         track(model, pts[None], mask[None], init="given")
+
+
+@pytest.mark.slow
+def test_cli_track_init_auto_on_silhouettes_without_ground_truth(tmp_path, capsys):
+    import h5py
+
+    from torchhand.cli import main
+    from torchhand.data import read_result, read_sequence
+
+    seq = tmp_path / "s.h5"
+    args = ["simulate", "--motion", "random", "--frames", "4", "--voxels", "none", "--voxel-size", "0.004"]
+    assert main([*args, "--resolution", "128", "--out", str(seq)]) == 0
+    truth = read_sequence(seq).keypoints
+    with h5py.File(seq, "a") as f:  # silhouettes and cameras only, as real data come
+        for name in ("pose", "keypoints", "labels", "points", "mask"):
+            if name in f:
+                del f[name]
+    capsys.readouterr()
+    res = tmp_path / "r.h5"
+    assert main(["track", str(seq), "--out", str(res), "--voxel-size", "0.004"]) == 0
+    out = capsys.readouterr().out
+    assert "frame 0 initialised automatically" in out and "mean keypoint error" not in out
+    r = read_result(res)
+    assert r["attrs"]["init"] == "auto" and r["pose"].shape == (4, 27)
+    assert r["health"].shape == r["reinitialized"].shape == (4,)
+    err = (r["keypoints"] - truth).norm(dim=-1).mean(-1)
+    assert (err < 0.012).all(), err

@@ -265,7 +265,14 @@ def _run_carve(args: argparse.Namespace) -> int:
 def _add_track(p: argparse.ArgumentParser) -> None:
     p.add_argument("sequence", metavar="SEQ.h5")
     p.add_argument("--out", required=True, metavar="RESULT.h5")
-    p.add_argument("--init", choices=["pose", "keypoints"], default="pose")
+    p.add_argument(
+        "--init",
+        choices=["pose", "keypoints", "auto"],
+        default=None,
+        help="frame 0 from the true pose or keypoints, or auto (no ground truth: multi-start); default: pose, "
+        "else keypoints, else auto, by what the file holds",
+    )
+    p.add_argument("--no-recover", action="store_true", help="do not re-initialise frames judged lost")
     p.add_argument("--method", choices=["exact", "paper"], default="exact")
     _add_hand_choice(p)
     p.add_argument("--device", default="cpu")
@@ -307,15 +314,16 @@ def _run_track(args: argparse.Namespace) -> int:
         args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
     )
     model = item.hand.model().to(device)
-    points, mask, start = stack_inputs([item], args.init, model.device, model.dtype)
+    points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
     t0 = time.perf_counter()
-    res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, **start)
+    recover = not args.no_recover
+    res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, recover=recover, **start)
     dt = time.perf_counter() - t0
     write_result(
         args.out, res,
-        {"method": args.method, **item.hand.attrs(), "init": args.init, "outliers": int(not args.no_outliers),
-         "source": str(args.sequence)},
+        {"method": args.method, **item.hand.attrs(), "init": item.init, "outliers": int(not args.no_outliers),
+         "recover": int(recover), "source": str(args.sequence)},
     )  # fmt: skip
     T = res.pose.shape[1]
     empty = res.empty[0].cpu()
@@ -326,8 +334,15 @@ def _run_track(args: argparse.Namespace) -> int:
             msg += f", mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)"
         else:
             msg += ", no keypoint error: no frame had voxels"
+    if item.init == "auto":
+        msg += ", frame 0 initialised automatically"
     print(msg)
     _print_frame_flags(int(empty.sum()), int(res.sparse[0].sum()), T)
+    lost, reinit = int((res.health[0] < 0).sum()), int(res.reinitialized[0].sum())
+    if reinit:
+        print(f"{reinit} of {T} frames judged lost and re-initialised")
+    if lost:
+        print(f"{lost} of {T} frames below health 0 (judged lost{'' if recover else ', not re-initialised'})")
     return 0
 
 
@@ -344,7 +359,13 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="SEQ.h5|DIR", help="sequence files, or folders of *.h5 files")
     p.add_argument("--out", required=True, metavar="REPORT_DIR", help="report folder (report.json, CSV, plots)")
     p.add_argument("--method", choices=["exact", "paper"], default="exact")
-    p.add_argument("--init", choices=["pose", "keypoints"], default="pose", help="start from the true pose/keypoints")
+    p.add_argument(
+        "--init",
+        choices=["pose", "keypoints", "auto"],
+        default="pose",
+        help="frame 0 from the true pose or keypoints, or auto (multi-start, no ground truth used)",
+    )
+    p.add_argument("--no-recover", action="store_true", help="do not re-initialise frames judged lost")
     p.add_argument("--device", default="cpu", help="cpu or cuda; under torchrun with CUDA: cuda:LOCAL_RANK")
     p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
     p.add_argument(
@@ -373,7 +394,8 @@ def _run_eval(args: argparse.Namespace) -> int:
     _check_voxel_size(args.voxel_size)
     cfg = EvalConfig(
         inputs=list(args.inputs), out=args.out, method=args.method, outliers=not args.no_outliers, init=args.init,
-        velocity=not args.no_velocity, device=args.device, dtype=args.dtype, batch_size=args.batch_size,
+        recover=not args.no_recover, velocity=not args.no_velocity, device=args.device, dtype=args.dtype,
+        batch_size=args.batch_size,
         voxel_size=args.voxel_size, hand=args.hand, side=args.side, override_hand=args.override_hand,
         plots=not args.no_plots, resume=args.resume,
     )  # fmt: skip
@@ -499,8 +521,8 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--suite",
         metavar="NAMES",
-        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, labels, or 'all' "
-        "(default: carving, tracking and the Adam baseline)",
+        help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, labels, init, "
+        "or 'all' (default: carving, tracking and the Adam baseline)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")

@@ -48,6 +48,7 @@ __all__ = [
     "HandSpec",
     "hand_for_file",
     "TrackInput",
+    "default_init",
     "load_for_tracking",
     "stack_inputs",
     "carve_sequence",
@@ -55,7 +56,15 @@ __all__ = [
     "simulate_sequence",
 ]
 
-Init = Literal["pose", "keypoints"]
+Init = Literal["pose", "keypoints", "auto"]
+
+
+def default_init(seq: SequenceData) -> str:
+    """The start a sequence allows by default: ``"pose"`` when it holds ``/pose``, else ``"keypoints"`` when it
+    holds ``/keypoints``, else ``"auto"`` (:func:`torchhand.estimate.initialize.initialize`, no ground truth)."""
+    if seq.pose is not None:
+        return "pose"
+    return "keypoints" if seq.keypoints is not None else "auto"
 
 
 class UnusableSequenceError(TorchhandError):
@@ -247,7 +256,8 @@ class TrackInput:
     Attributes:
         path: the file. sequence: its content (CPU tensors). points: ``(T, N, 3)`` voxel centres and
         mask: ``(T, N)`` bool, the file's or, when ``carved``, carved from its silhouettes (CPU, float32).
-        hand: the hand to track it with (:func:`hand_for_file`).
+        hand: the hand to track it with (:func:`hand_for_file`). init: how frame 0 starts (``"pose"``,
+        ``"keypoints"`` or ``"auto"``).
     """
 
     path: str
@@ -256,6 +266,7 @@ class TrackInput:
     mask: torch.Tensor
     carved: bool
     hand: HandSpec = field(default_factory=HandSpec)
+    init: str = "pose"
 
     @property
     def num_frames(self) -> int:
@@ -300,7 +311,7 @@ def with_carved_voxels(
 
 def load_for_tracking(
     path: str | os.PathLike,
-    init: Init = "pose",
+    init: Init | None = "pose",
     voxel_size: float = 0.003,
     device="cpu",
     for_metrics: bool = False,
@@ -311,7 +322,9 @@ def load_for_tracking(
     """Read a sequence file and make it ready to track; carves it (on ``device``) when it has no ``/points``.
 
     Args:
-        init: what frame 0 starts from: the true ``"pose"`` or the true ``"keypoints"`` (fitted).
+        init: what frame 0 starts from: the true ``"pose"``, the true ``"keypoints"`` (fitted), ``"auto"`` (no
+            ground truth: :func:`torchhand.estimate.initialize.initialize`), or None: the file's
+            :func:`default_init` (recorded in :attr:`TrackInput.init`).
         voxel_size: of the carving (m). for_metrics: the file must also hold ``/keypoints``, to score against.
         hand, side, override_hand: the hand asked for, see :func:`hand_for_file` (its notice for a file that
             records no hand is a :class:`~torchhand.errors.TorchhandWarning`).
@@ -331,6 +344,10 @@ def load_for_tracking(
             f"{where}: root attribute 'param_names' is not the hand model's pose layout (column {i}: the file has "
             f"{seq.param_names[i]!r}, the model {HandModel.param_names[i]!r})"
         )
+    if init is None:
+        init = default_init(seq)
+    if init not in ("pose", "keypoints", "auto"):
+        raise TorchhandError(f"init: expected 'pose', 'keypoints', 'auto' or None, got {init!r}")
     if for_metrics and seq.keypoints is None:
         raise UnusableSequenceError(where, "no /keypoints ground truth for the metrics")
     if init == "pose" and seq.pose is None:
@@ -339,7 +356,7 @@ def load_for_tracking(
         raise UnusableSequenceError(where, "no /keypoints ground truth for init 'keypoints'")
     spec, notice = hand_for_file(seq.meta, where, hand, side, override_hand)  # before carving: a mismatch is cheap
     if seq.points is not None:
-        item = TrackInput(where, seq, seq.points, seq.mask.bool(), carved=False, hand=spec)
+        item = TrackInput(where, seq, seq.points, seq.mask.bool(), carved=False, hand=spec, init=init)
     else:
         if seq.silhouettes is None or seq.cameras_K.shape[0] == 0:
             raise UnusableSequenceError(where, "no /points and no silhouettes to carve")
@@ -347,7 +364,7 @@ def load_for_tracking(
             points, mask = carve_sequence(seq, voxel_size, None, 1, device)
         except TorchhandError as e:
             raise UnusableSequenceError(where, f"carving failed: {type(e).__name__}: {e}") from e
-        item = TrackInput(where, seq, points, mask.bool(), carved=True, hand=spec)
+        item = TrackInput(where, seq, points, mask.bool(), carved=True, hand=spec, init=init)
     if notice:
         warnings.warn(notice, TorchhandWarning, stacklevel=2)
     return item
@@ -362,11 +379,13 @@ def stack_inputs(
         ``points (S, T, N, 3)`` and ``mask (S, T, N)`` (the longest sequence, the largest voxel set, N >= 1;
         padding masked out: shorter sequences end in empty frames), and the keyword arguments of
         :func:`torchhand.estimate.track` for frame 0's start: ``{"init_pose": (S, 27)}`` or
-        ``{"init_keypoints": (S, 21, 3)}`` from each sequence's ground truth.
+        ``{"init_keypoints": (S, 21, 3)}`` from each sequence's ground truth, or ``{"init": "auto"}``.
     """
     points = pad_stack([it.points.to(dtype) for it in items], 0.0, ragged=2, min_size=(0, 1)).to(device)
     mask = pad_stack([it.mask for it in items], False, ragged=2, min_size=(0, 1)).to(device)
-    if init == "pose":
+    if init == "auto":
+        start = {"init": "auto"}
+    elif init == "pose":
         start = {"init_pose": torch.stack([it.sequence.pose[0] for it in items]).to(device, dtype)}
     else:
         start = {"init_keypoints": torch.stack([it.sequence.keypoints[0] for it in items]).to(device, dtype)}

@@ -92,7 +92,10 @@ class EvalConfig:
         inputs: sequence files and folders (a folder stands for its ``*.h5``, sorted by name).
         out: the report folder.
         method, outliers: the ECM M-step (``"exact"`` / ``"paper"``) and the uniform outlier component.
-        init: start frame 0 from the ground-truth ``"pose"`` or from the ground-truth ``"keypoints"`` (fitted).
+        init: start frame 0 from the ground-truth ``"pose"``, from the ground-truth ``"keypoints"`` (fitted), or
+            ``"auto"`` (no ground truth: :func:`torchhand.estimate.initialize.initialize`); None: per file, its
+            :func:`torchhand.pipeline.default_init` (a batch holds sequences of one start).
+        recover: re-initialise frames judged lost (:func:`torchhand.estimate.track` ``recover``).
         velocity: start each frame from a constant-velocity prediction (else from the previous pose).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``; under torchrun with CUDA each rank uses ``cuda:LOCAL_RANK``.
         dtype: ``"float64"`` (results independent of batching) or ``"float32"``.
@@ -109,7 +112,8 @@ class EvalConfig:
     out: str = "eval"
     method: str = "exact"
     outliers: bool = True
-    init: str = "pose"
+    init: str | None = "pose"
+    recover: bool = True
     velocity: bool = True
     device: str = "cpu"
     dtype: str = "float64"
@@ -123,8 +127,8 @@ class EvalConfig:
     resume: bool = False
 
     def __post_init__(self):
-        if self.init not in ("pose", "keypoints"):
-            raise TorchhandError(f"init: expected 'pose' or 'keypoints', got {self.init!r}")
+        if self.init not in ("pose", "keypoints", "auto", None):
+            raise TorchhandError(f"init: expected 'pose', 'keypoints', 'auto' or None, got {self.init!r}")
         if self.dtype not in ("float32", "float64"):
             raise TorchhandError(f"dtype: expected 'float32' or 'float64', got {self.dtype!r}")
         if self.batch_size < 0:
@@ -187,6 +191,7 @@ def result_settings(config: EvalConfig) -> dict[str, object]:
         "method": config.method,
         "outliers": bool(config.outliers),
         "init": config.init,
+        "recover": bool(config.recover),
         "velocity": bool(config.velocity),
         "dtype": config.dtype,
         "voxel_size": float(config.voxel_size),
@@ -208,12 +213,12 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
     from torchhand.pipeline import stack_inputs
 
     dev = model.device
-    points, mask, start = stack_inputs(items, config.init, dev, model.dtype)
+    points, mask, start = stack_inputs(items, items[0].init, dev, model.dtype)
     ecm_config = ECMConfig(method=config.method, outliers=config.outliers)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     t0 = time.perf_counter()
-    res = track(model, points, mask, config=ecm_config, velocity=config.velocity, **start)
+    res = track(model, points, mask, config=ecm_config, velocity=config.velocity, recover=config.recover, **start)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     seconds = time.perf_counter() - t0
@@ -308,7 +313,7 @@ def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) 
             name = sequence_name(index, it.path)
             mean_voxels = float(it.mask.sum(-1).double().mean())
             attrs = {
-                **it.hand.attrs(), "method": config.method, "init": config.init, "outliers": int(config.outliers),
+                **it.hand.attrs(), "method": config.method, "init": it.init, "outliers": int(config.outliers),
                 "velocity": int(config.velocity), "dtype": config.dtype, "source": it.path,
                 "input_size": identity["size"], "input_mtime_ns": identity["mtime_ns"],
                 "input_sha256": identity["sha256"], "settings": settings, "carved": int(it.carved),
@@ -351,8 +356,8 @@ def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) 
                 path, config.init, config.voxel_size, config.device, for_metrics=True, hand=asked, side=config.side,
                 override_hand=config.override_hand,
             )  # fmt: skip
-            if pending and not it.hand.same_hand(pending[0][1].hand):
-                flush()  # another hand: another model, another batch
+            if pending and (not it.hand.same_hand(pending[0][1].hand) or it.init != pending[0][1].init):
+                flush()  # another hand (another model) or another start: another batch
             pending.append((index, it, identity))
         except (FileFormatError, OSError) as e:
             records.append(SkippedFile(index, str(path), f"{type(e).__name__}: {e}"))
