@@ -184,3 +184,17 @@ def test_estimate_voxel_size_known_spacing():
     one = estimate_voxel_size(grid[None, :1], torch.ones(1, 1, dtype=torch.bool))
     none = estimate_voxel_size(torch.zeros(2, 0, 3, dtype=torch.float64), torch.zeros(2, 0, dtype=torch.bool))
     assert one.tolist() == [0.003] and none.tolist() == [0.003, 0.003]
+
+
+def test_ecm_records_no_graph_whatever_the_inputs(model):
+    """Issue 11: ecm recorded all its iterations when inputs required grad; it runs under no_grad now, with
+    the same result."""
+    truth = random_poses(model, 2, seed=3)
+    points, mask, _ = fill_frames(model, truth, 0.006)
+    start = model.clamp(truth + 0.02)
+    ref = ecm(model, points, mask, start, config=ECMConfig(max_iters=5))
+    p, lw, info = ecm(
+        model, points.clone().requires_grad_(), mask, start.clone().requires_grad_(), config=ECMConfig(max_iters=5)
+    )
+    assert not p.requires_grad and not lw.requires_grad and p.grad_fn is None
+    assert torch.equal(p, ref[0]) and torch.equal(lw, ref[1]) and torch.equal(info.loglik, ref[2].loglik)

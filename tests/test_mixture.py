@@ -144,3 +144,25 @@ def test_outlier_density_is_bounding_box():
     pts = torch.tensor([[[0.0, 0, 0], [0.1, 0.2, 0.3], [5.0, 5, 5]]])
     mask = torch.tensor([[True, True, False]])
     assert math.isclose(outlier_log_density(pts, mask, margin=0.0).item(), -math.log(0.1 * 0.2 * 0.3), rel_tol=1e-5)
+
+
+def test_e_step_is_differentiable_and_equals_the_inplace_path():
+    """Issue 11: backward through the public E-step raised an in-place error; now it runs out of place when an
+    input requires grad, with the values of the in-place path bit for bit."""
+    pts, mask, means, covs, lw = _setup(N=12)
+    P, logdet = torch.linalg.inv(covs), torch.logdet(covs)
+    olog = outlier_log_density(pts, mask)
+    resp0, ll0 = e_step(pts, mask, means, P, logdet, lw, olog)
+    m = means.clone().requires_grad_()
+    resp, ll = e_step(pts, mask, m, P, logdet, lw, olog)
+    assert torch.equal(resp.detach(), resp0) and torch.equal(ll.detach(), ll0)
+    (ll.sum() + resp[..., 3].sum()).backward()
+    assert m.grad is not None and torch.isfinite(m.grad).all()
+
+    def f(x, mu):
+        r, lik = e_step(x, mask, mu, P, logdet, lw, olog)
+        return lik, r[..., :NUM_SEGMENTS]
+
+    args = (pts.clone().requires_grad_(), means.clone().requires_grad_())
+    assert torch.autograd.gradcheck(f, args, fast_mode=True)
+    assert torch.autograd.gradgradcheck(f, args, fast_mode=True)

@@ -32,6 +32,8 @@ __all__ = [
     "ECMConfig",
     "ECMInfo",
     "ecm",
+    "ecm_step",
+    "weight_floor",
     "initial_log_weights",
     "check_model_dtype",
     "estimate_voxel_size",
@@ -174,6 +176,7 @@ def _precisions(model: HandModel, R: torch.Tensor, extra_variance: float):
     return P, logdet
 
 
+@torch.no_grad()
 def ecm(
     model: HandModel,
     points: torch.Tensor,
@@ -198,6 +201,11 @@ def ecm(
         (``ECMConfig.sparse_fraction``); neither is ``converged``. Each frame is fitted centred on its voxels'
         centroid, so the result does not depend on where the data lie (in float32 too, up to the rounding of
         the input coordinates).
+
+    Autograd: ``ecm`` records no graph, whatever its inputs (it runs under ``torch.no_grad``, so its 30-odd
+    iterations cost no graph memory); its outputs are detached. For gradients through a refinement use
+    :class:`torchhand.nn.HandRefiner` (``backward="implicit"`` or ``"unroll"``), for a differentiable loss
+    :func:`torchhand.nn.mixture_nll`.
 
     Raises:
         ShapeError, DTypeError, DeviceError: inputs of the wrong shape, dtype or device.
@@ -537,3 +545,66 @@ def _paper_iteration(model: HandModel, frames: Frames, stage: Stage, result: Sta
         converged=result.converged | conv,
     )
     return new, conv
+
+
+def weight_floor(model: HandModel, config: ECMConfig) -> torch.Tensor:
+    """The mixing weights' floor ``(K,)`` of :func:`ecm`'s stages: ``config.weight_floor`` of each segment's
+    volume share, and the outlier floor (K = 17 with ``config.outliers``)."""
+    floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
+    if config.outliers:
+        floor = torch.cat([floor[:-1], floor.new_tensor([OUTLIER_WEIGHT_FLOOR])])
+    return floor
+
+
+def ecm_step(
+    model: HandModel,
+    features: torch.Tensor,
+    mask: torch.Tensor,
+    pose: torch.Tensor,
+    log_weights: torch.Tensor,
+    prior_pose: torch.Tensor,
+    outlier_log: torch.Tensor | None = None,
+    config: ECMConfig | None = None,
+    damping: float | torch.Tensor = 1e-3,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One ECM iteration as a pure tensor function: the E-step at ``pose``, the mixing-weight update, and one
+    damped Gauss-Newton step of the exact M-step (no acceptance test, no convergence test).
+
+    The iteration :func:`ecm`'s exact loop is built from, without its bookkeeping: no data-dependent control
+    flow and no host sync, so it is differentiable (``torchhand.nn.HandRefiner(backward="unroll")`` runs
+    autograd through it) and compiles with ``torch.compile(fullgraph=True)`` (value checks off).
+
+    Args:
+        features: ``(B, N, 10)`` :func:`~torchhand.estimate.mixture.voxel_features` of the (centred) voxels;
+            mask ``(B, N)`` bool.
+        pose: ``(B, 27)``; log_weights ``(B, K)``; prior_pose ``(B, 27)`` where the joint prior pulls.
+        outlier_log: ``(B,)`` the outlier component's log-density (K = 17).
+        config: the stage's settings (``extra_variance``, ``prior_weight``, ``support_weight``, floors, cap).
+        damping: the Marquardt damping of the step, a number or ``(B,)``.
+
+    Returns:
+        ``pose (B, 27)`` after the step (clamped into the limits; parameters on a limit pushed outwards are held),
+        ``log_weights (B, K)`` of the E-step and ``loglik (B,)`` at the input pose.
+    """
+    config = config or ECMConfig()
+    st = model.state(pose, "segments", check=False)
+    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    resp, resp_out, ll = e_step_kn(features, mask, st.means, P, logdet, log_weights, outlier_log)
+    stats = sufficient_statistics_kn(features, resp)
+    pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
+    cap = config.outlier_cap if config.outliers and config.outlier_cap < 1 else None
+    new_lw = update_log_weights(_counts(resp, resp_out), weight_floor(model, config), cap)
+    r, J = ExactObjective(model, stats, prior_pose, pw, config.extra_variance)(pose, st)
+    g = (J.transpose(-1, -2) @ r[..., None]).squeeze(-1)
+    H = J.transpose(-1, -2) @ J
+    diag = torch.diagonal(H, dim1=-2, dim2=-1)
+    eps = 1e-9 * diag.mean(-1, keepdim=True).clamp(min=1e-30) + 1e-30
+    lam = torch.as_tensor(damping, dtype=pose.dtype, device=pose.device).expand(pose.shape[0])
+    Hd = H + torch.diag_embed(lam[:, None] * (diag + eps) + eps)
+    tol = 1e-9 * (1 + pose.detach().abs())
+    fixed = ((pose <= model.lower + tol) & (g > 0)) | ((pose >= model.upper - tol) & (g < 0))
+    free = (~fixed).to(H.dtype)
+    Hd = Hd * free[:, :, None] * free[:, None, :] + torch.diag_embed(1 - free)
+    L = torch.linalg.cholesky_ex(Hd)[0]
+    step = -torch.cholesky_solve((g * free)[..., None], L).squeeze(-1)
+    return model.clamp(retract_pose(pose, step)), new_lw, ll

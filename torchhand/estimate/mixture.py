@@ -120,7 +120,8 @@ def e_step(
 
     Returns:
         responsibilities ``(B, N, K)`` (rows of padded voxels are zero) and the log-likelihood ``(B,)``
-        summed over the valid voxels.
+        summed over the valid voxels. Both are differentiable in every input (see :func:`e_step_kn`); the
+        differentiable loss of a pipeline is :func:`torchhand.nn.mixture_nll`.
     """
     resp, resp_out, loglik = e_step_kn(
         voxel_features(points), mask, means, precisions, logdets, log_weights, outlier_logdensity
@@ -140,11 +141,17 @@ def e_step_kn(
     outlier_logdensity: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """:func:`e_step` from the features ``feats (B, N, 10)`` of :func:`voxel_features`, in the ``(B, K, N)``
-    layout, in place where it can be (no checks: the estimator's loops call it).
+    layout (no checks: the estimator's loops call it).
+
+    The work runs in place on its own temporaries where autograd records nothing (the estimator's loops, under
+    ``torch.no_grad``); when grad mode is on and an input requires grad, the same operations run out of place,
+    so responsibilities and log-likelihood are differentiable (the same values, bit for bit).
 
     Returns the segment responsibilities ``(B, 16, N)``, the outlier responsibilities ``(B, N)`` (None without
     the outlier component) and the log-likelihood ``(B,)``.
     """
+    inputs = (feats, means, precisions, logdets, log_weights, outlier_logdensity)
+    inplace = not (torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs))
     logp = log_gaussians_kn(feats, means, precisions, logdets, log_weights[:, :NUM_SEGMENTS])  # (B, 16, N)
     top = logp.amax(1)  # (B, N)
     out = None
@@ -154,14 +161,17 @@ def e_step_kn(
         out = (outlier_logdensity + log_weights[:, NUM_SEGMENTS])[:, None].expand_as(top)
         top = torch.maximum(top, out)
     # clamped: keeps exp out of slow float32 denormals
-    p = logp.sub_(top[:, None]).clamp_(min=-80.0).exp_()
+    if inplace:
+        p = logp.sub_(top[:, None]).clamp_(min=-80.0).exp_()
+    else:
+        p = logp.sub(top[:, None]).clamp(min=-80.0).exp()
     total = p.sum(1)
     if out is not None:
-        p_out = (out - top).clamp_(min=-80.0).exp_()
+        p_out = (out - top).clamp(min=-80.0).exp()
         total = total + p_out
     loglik = ((top + total.log()) * mask).sum(-1)
     scale = mask / total
-    resp = p.mul_(scale[:, None])
+    resp = p.mul_(scale[:, None]) if inplace else p.mul(scale[:, None])
     resp_out = None if out is None else p_out * scale
     return resp, resp_out, loglik
 
