@@ -16,10 +16,16 @@ _LAZY = {
     "mixture_nll": "torchhand.nn.loss",
     "mixture_loglik": "torchhand.nn.loss",
     "MixtureLoss": "torchhand.nn.loss",
+    "HandRefiner": "torchhand.nn.refiner",
+    "RefinerResult": "torchhand.nn.refiner",
+    "refiner_config": "torchhand.nn.refiner",
+    "BACKWARD_MODES": "torchhand.nn.implicit",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
+    from torchhand.nn.implicit import BACKWARD_MODES
     from torchhand.nn.loss import MixtureLoss, mixture_loglik, mixture_nll
+    from torchhand.nn.refiner import HandRefiner, RefinerResult, refiner_config
 
 __all__ = list(_LAZY)
