@@ -4,11 +4,12 @@ import pytest
 import torch
 from torch.autograd import gradcheck, gradgradcheck
 
-from tests.conftest import fill_frames, random_poses
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
 from torchhand.estimate.ecm import initial_log_weights
 from torchhand.estimate.mixture import e_step, outlier_log_density
 from torchhand.nn.loss import MixtureLoss, mixture_loglik, mixture_nll
+
+from .conftest import fill_frames, random_poses
 
 
 def _frames(model, n=2, seed=0, keep=None, jitter=0.0):

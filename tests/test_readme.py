@@ -10,7 +10,9 @@ EXAMPLES = dict(re.findall(r"<!-- example: (\w+) -->\n```python\n(.*?)```", READ
 
 # what each example prints, and the bound its number must stay below: a new example needs an entry here
 CHECKS = {
-    "api": (r"mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
+    "api": (r"^mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
+    # the refiner from rough starts: all 8 frames converge, mean keypoint error in mm
+    "api-refiner": (r"refiner: 8 of 8 converged, mean keypoint error ([0-9.]+) mm", 2.0),
     "files": (r"carved: mean keypoint error ([0-9.]+) mm", 10.0),  # mm, a 4-camera hull of 96 px images
     "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
     "init": (r"worst frame ([0-9.]+) mm", 10.0),  # mm, 2 prior poses of any orientation, 5 mm voxels
@@ -28,7 +30,8 @@ def test_readme_example_runs(name, capsys, tmp_path, monkeypatch):
     exec(compile(EXAMPLES[name], f"README:{name}", "exec"), {})
     out = capsys.readouterr().out
     assert name in CHECKS, f"README example {name!r}: say in CHECKS what it prints"
-    pattern, bound = CHECKS[name]
-    found = re.search(pattern, out)
-    assert found, f"README example {name!r} printed {out!r}"
-    assert float(found.group(1)) < bound
+    for key in [k for k in CHECKS if k == name or k.startswith(f"{name}-")]:  # "api-refiner": a second line
+        pattern, bound = CHECKS[key]
+        found = re.search(pattern, out, flags=re.M)
+        assert found, f"README example {name!r} printed {out!r}"
+        assert float(found.group(1)) < bound

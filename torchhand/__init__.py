@@ -3,7 +3,8 @@
 The public names below are imported lazily (on first use), so ``import torchhand`` costs little more than
 ``import torch``. The subpackages follow the data flow: :mod:`torchhand.hand` (the model),
 :mod:`torchhand.observe` (cameras, silhouettes, voxels), :mod:`torchhand.estimate` (E-step, M-steps, ECM,
-tracking), :mod:`torchhand.data` (files), :mod:`torchhand.eval` (metrics, evaluation), :mod:`torchhand.bench`.
+tracking), :mod:`torchhand.nn` (the refiner and loss for learning pipelines), :mod:`torchhand.data` (files),
+:mod:`torchhand.eval` (metrics, evaluation), :mod:`torchhand.bench`.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ _LAZY = {
     "InitInfo": "torchhand.estimate.initialize",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
+    "nn": "torchhand.nn",
     "SolverInfo": "torchhand.solver",
     "gauss_newton": "torchhand.solver",
 }
@@ -70,6 +72,7 @@ __all__ = [
     "SEGMENT_NAMES",
     "SolverInfo",
     "gauss_newton",
+    "nn",
     "TorchhandError",
     "ShapeError",
     "DTypeError",
