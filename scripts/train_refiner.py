@@ -3,8 +3,9 @@ with a network trained with torchhand.nn.mixture_nll alone (no labels). See torc
 
 Usage: python scripts/train_refiner.py [--out DIR] [--quick] [--threads N] [--train-samples S] [--test-samples S]
        [--epochs E] [--self-epochs E]
-Writes DIR/results.json and DIR/train_refiner.png (atomically) and prints the results table; the label sets are
-generated into DIR/labels_train and DIR/labels_test (a rerun reuses them). --quick is a smoke run of seconds.
+Writes DIR/results.json, DIR/train_refiner.png and DIR/networks.pt (atomically) and prints the results table;
+the label sets are generated into DIR/labels_train and DIR/labels_test (a rerun reuses them). --quick is a smoke
+run of seconds.
 """
 
 from __future__ import annotations

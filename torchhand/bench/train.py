@@ -430,31 +430,18 @@ def frame_errors(model: HandModel, pose: torch.Tensor, keypoints: torch.Tensor) 
 # ------------------------------------------------------------------------------------------ refinement
 def refine(model: HandModel, points: torch.Tensor, mask: torch.Tensor, init: torch.Tensor, batch: int):
     """:class:`torchhand.nn.HandRefiner` (its defaults, ``backward="none"``) from ``init (S, 27)``, ``batch``
-    frames per call. Returns ``(pose (S, 27), converged (S,), iterations (S,), seconds, name)``."""
-    try:
-        from torchhand.nn import HandRefiner
-    except ImportError:  # before torchhand.nn exists: the ECM it wraps, with the wide basin, named as such
-        HandRefiner = None
+    frames per call. Returns ``(pose (S, 27), converged (S,), iterations (S,), seconds)``."""
+    from torchhand.nn import HandRefiner
+
+    refiner = HandRefiner(model)
     poses, conv, iters = [], [], []
     t0 = time.perf_counter()
     for i in range(0, init.shape[0], batch):
-        p, m, x = points[i : i + batch], mask[i : i + batch], init[i : i + batch]
-        if HandRefiner is not None:
-            res = HandRefiner(model)(p, m, init_pose=x)
-            poses.append(res.pose)
-            conv.append(res.converged)
-            iters.append(res.iterations)
-        else:
-            from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ecm
-
-            pose, _, info = ecm(model, p, m, x, config=ECMConfig(coarse_to_fine=WIDE_BASIN))
-            poses.append(pose)
-            conv.append(info.converged)
-            iters.append(info.iterations)
-    name = (
-        "torchhand.nn.HandRefiner" if HandRefiner is not None else "torchhand.estimate.ecm(coarse_to_fine=WIDE_BASIN)"
-    )
-    return torch.cat(poses), torch.cat(conv), torch.cat(iters), time.perf_counter() - t0, name
+        res = refiner(points[i : i + batch], mask[i : i + batch], init_pose=init[i : i + batch])
+        poses.append(res.pose)
+        conv.append(res.converged)
+        iters.append(res.iterations)
+    return torch.cat(poses), torch.cat(conv), torch.cat(iters), time.perf_counter() - t0
 
 
 # ------------------------------------------------------------------------------------------ the run
@@ -594,7 +581,7 @@ def run(config: TrainConfig, log=print) -> dict:
         history[key] = dataclasses.asdict(hist)
         pose = predict(model, net, test, config)
         results[key] = _summary(frame_errors(model, pose, test["keypoints"]))
-        refined, conv, iters, seconds, name = refine(model, full["points"], full["mask"], pose, config.refine_batch)
+        refined, conv, iters, seconds = refine(model, full["points"], full["mask"], pose, config.refine_batch)
         saved[key] = {"network": net.state_dict(), "pose": pose, "refined_pose": refined, "converged": conv}
         timing[f"refine_{key}"] = seconds
         results[f"{key}_refined"] = _summary(frame_errors(model, refined, test["keypoints"]), conv, iters)
@@ -605,7 +592,7 @@ def run(config: TrainConfig, log=print) -> dict:
         "machine": machine_info(),
         "benchmark": "scripts/train_refiner.py",
         "config": dataclasses.asdict(config),
-        "refiner": name,
+        "refiner": "torchhand.nn.HandRefiner(model) (defaults, backward='none')",
         "results": results,
         "targets": targets(results),
         "history": history,
