@@ -6,6 +6,7 @@ from torch import nn
 from torch.func import functional_call
 
 from torchhand.errors import DTypeError, ModelError, value_checks
+from torchhand.hand.kinematics import chain_transforms
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape, shape_geometry
 from torchhand.layout import JOINTS
@@ -40,6 +41,15 @@ def test_native_chain_backward_matches_pytorch_kinematics(model64):
     (g_native,) = torch.autograd.grad((model64.chain.forward(th, backend="native") * w).sum(), th)
     (g_pk,) = torch.autograd.grad((model64.chain.forward(th, backend="pk") * w).sum(), th)
     torch.testing.assert_close(g_native, g_pk, rtol=1e-10, atol=1e-12)
+
+
+def test_chain_transforms_any_frame_numbering(model64):
+    """Frames numbered level by level take the block path; any other numbering the general one: the same bits."""
+    c = model64.chain
+    th = random_poses(model64, 5, seed=1)[:, JOINTS]
+    shuffled = c.levels[:1] + tuple(tuple(reversed(level)) for level in c.levels[1:])
+    args = (c.axes, c.offsets, c.is_revolute, c.frame_joint, c.parent)
+    assert torch.equal(chain_transforms(th, *args, shuffled), chain_transforms(th, *args, c.levels))
 
 
 def test_backend_is_checked():

@@ -83,6 +83,16 @@ def chain_transforms(
     eye = torch.eye(4, dtype=theta.dtype, device=theta.device)
     joint = torch.where(is_revolute.reshape(-1, 1, 1, 1), per_frame, eye.reshape(1, 1, 4, 4).expand(F, B, 4, 4))
     local = offsets.unsqueeze(1) @ joint  # (F, B, 4, 4)
+    starts = [level[0] for level in levels]
+    if all(tuple(range(s, s + len(level))) == level for s, level in zip(starts, levels)) and starts[0] == 0:
+        # frames numbered level by level (pytorch-kinematics numbers them breadth-first): one block per level,
+        # each parent in the block before
+        blocks = [local[: len(levels[0])]]
+        for d in range(1, len(levels)):
+            s, n = starts[d], len(levels[d])
+            rows = [parent[i] - starts[d - 1] for i in levels[d]]
+            blocks.append(blocks[-1][rows] @ local[s : s + n])
+        return torch.cat(blocks)
     T: list[torch.Tensor | None] = [None] * F
     for i in levels[0]:
         T[i] = local[i]
