@@ -16,7 +16,9 @@ batch size in ``compile_batches`` (64 and 256) and for :meth:`HandModel.keypoint
 data; ``torch.compile(fullgraph=True)`` needs it off): eager with the native chain (what the model runs), eager
 with pytorch-kinematics' kernel (``backend="pk"``), and ``torch.compile(fullgraph=True, dynamic=False)`` of the
 native model, compiled once per function and batch size (``compile_s``: the first call, compilation included),
-its largest deviation from eager and its speed-up.
+its largest deviation from eager and its speed-up. The three are timed in interleaved rounds (one call of each
+in turn, 10 to 200 rounds within the timing budget), median and min, so that a neighbour's load on a shared
+machine falls on all three alike.
 
 Targets (reported, not asserted; at ``B = 1024``): keypoints with their Jacobian <= 30 ms, ``fit_keypoints``
 <= 1 s, >= 95% of the targets fitted below 0.5 mm; noisy ``fit_keypoints`` <= 1 s with every set converged.
@@ -24,7 +26,9 @@ Targets (reported, not asserted; at ``B = 1024``): keypoints with their Jacobian
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass
+from functools import partial
 from typing import ClassVar
 
 import torch
@@ -40,6 +44,8 @@ __all__ = ["ModelBenchConfig", "run", "show", "SUITE"]
 
 #: the batch size the targets are stated for
 TARGET_BATCH = 1024
+#: bounds on the interleaved rounds of the eager-against-compiled rows (the timing budget sizes them)
+COMPILE_REPEATS = (10, 200)
 
 
 @dataclass
@@ -122,6 +128,22 @@ def run(config: ModelBenchConfig) -> dict:
     return {"dtype": str(model.dtype).removeprefix("torch."), "rows": rows, "compiled": compiled, "targets": targets}
 
 
+def _interleaved(fns: dict, device, repeats: int) -> dict[str, dict[str, float]]:
+    """Median, IQR and min (seconds) of each of ``fns`` (name -> callable) over ``repeats`` rounds that call
+    them in turn, so that a neighbour's burst of load falls on all of them alike (after one warm-up round)."""
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for r in range(repeats + 1):
+        for name, fn in fns.items():
+            _, t = timed_once(fn, device)
+            if r:
+                times[name].append(t)
+    out = {}
+    for name, ts in times.items():
+        q = statistics.quantiles(ts, n=4, method="inclusive") if len(ts) >= 2 else [ts[0]] * 3
+        out[name] = {"median": statistics.median(ts), "iqr": q[2] - q[0], "min": min(ts)}
+    return out
+
+
 def _compiled_rows(model: HandModel, config: ModelBenchConfig, dev: torch.device) -> list[dict]:
     """Eager (native and pytorch-kinematics chains) against ``torch.compile(fullgraph=True)``, value checks off."""
     pk_model = HandModel(backend="pk").to(dev)
@@ -133,24 +155,29 @@ def _compiled_rows(model: HandModel, config: ModelBenchConfig, dev: torch.device
                 eager, eager_pk = getattr(model, name), getattr(pk_model, name)
                 fn = torch.compile(eager, fullgraph=True, dynamic=False)
                 out_c, t_compile = timed_once(lambda f=fn, p=pose: f(p), dev)
-                out_e, t_e = measure(lambda f=eager, p=pose: f(p), dev, config.timing)
-                _, t_pk = measure(lambda f=eager_pk, p=pose: f(p), dev, config.timing)
-                _, t_c = measure(lambda f=fn, p=pose: f(p), dev, config.timing)
+                out_e, t_first = timed_once(lambda f=eager, p=pose: f(p), dev)
+                repeats = int(min(COMPILE_REPEATS[1], max(COMPILE_REPEATS[0], config.timing.budget_s // t_first)))
+                fns = {"eager": partial(eager, pose), "pk": partial(eager_pk, pose), "compiled": partial(fn, pose)}
+                t = _interleaved(fns, dev, repeats)
                 outs_c = out_c if isinstance(out_c, tuple) else (out_c,)
                 outs_e = out_e if isinstance(out_e, tuple) else (out_e,)
                 rows.append(
                     {
                         "batch": B,
                         "function": name,
-                        "eager_ms": t_e["median"] * 1e3,
-                        "eager_ms_iqr": t_e["iqr"] * 1e3,
-                        "eager_pk_ms": t_pk["median"] * 1e3,
-                        "compiled_ms": t_c["median"] * 1e3,
-                        "compiled_ms_iqr": t_c["iqr"] * 1e3,
-                        "speedup": t_e["median"] / t_c["median"],
+                        "eager_ms": t["eager"]["median"] * 1e3,
+                        "eager_ms_iqr": t["eager"]["iqr"] * 1e3,
+                        "eager_ms_min": t["eager"]["min"] * 1e3,
+                        "eager_pk_ms": t["pk"]["median"] * 1e3,
+                        "eager_pk_ms_min": t["pk"]["min"] * 1e3,
+                        "compiled_ms": t["compiled"]["median"] * 1e3,
+                        "compiled_ms_iqr": t["compiled"]["iqr"] * 1e3,
+                        "compiled_ms_min": t["compiled"]["min"] * 1e3,
+                        "speedup": t["eager"]["median"] / t["compiled"]["median"],
+                        "speedup_min": t["eager"]["min"] / t["compiled"]["min"],
                         "compile_s": t_compile,
                         "max_abs_diff": max((a - b).abs().max().item() for a, b in zip(outs_c, outs_e)),
-                        "repeats": min(t_e["repeats"], t_pk["repeats"], t_c["repeats"]),
+                        "repeats": repeats,
                     }
                 )
     return rows
@@ -162,8 +189,8 @@ def show(result: dict) -> None:
             "fit_noisy_converged", "fit_noisy_rms_mm"]  # fmt: skip
     print_table(result["rows"], cols, title=f"\nhand model ({result['dtype']}, medians per call)")
     if result.get("compiled"):
-        cols = ["batch", "function", "eager_ms", "eager_pk_ms", "compiled_ms", "speedup", "compile_s", "max_abs_diff",
-                "repeats"]  # fmt: skip
+        cols = ["batch", "function", "eager_ms", "eager_ms_min", "eager_pk_ms", "eager_pk_ms_min", "compiled_ms",
+                "compiled_ms_min", "speedup", "speedup_min", "compile_s", "max_abs_diff", "repeats"]  # fmt: skip
         print_table(result["compiled"], cols, title="\neager against torch.compile(fullgraph=True), value checks off")
     print_targets(result["targets"], f"targets (batch {TARGET_BATCH})")
 
