@@ -158,7 +158,7 @@ def test_mismatched_state_dict_raises():
     with pytest.raises(ModelError, match="another topology"):
         m.load_state_dict(dict(sd, _extra_state=extra))
     urdf_model = HandModel.from_urdf(HandShape().to_urdf())
-    assert "shape_vector" not in urdf_model.state_dict()
+    assert "shape_vector" not in urdf_model.state_dict() and urdf_model.hand_shape() is None
     with pytest.raises(ModelError, match="built from a HandShape"):
         urdf_model.load_state_dict(sd)
     with pytest.raises(ModelError, match="no shape vector"):
@@ -240,8 +240,10 @@ def test_learnable_state_dict_round_trips():
     """A learnable hand and a fixed one load each other's state_dicts (the learnable one saves the derived
     tensors too); a trained shape vector carries over."""
     learn = HandModel(learnable_shape=True, dtype=torch.float64)
+    before = learn.segment_variances
     with torch.no_grad():
         learn.shape_vector.mul_(1.1)
+    torch.testing.assert_close(learn.segment_variances, 1.21 * before)  # the principal axes follow the shape
     fixed = HandModel(dtype=torch.float64)
     fixed.load_state_dict(learn.state_dict())
     p = random_poses(fixed, 3, seed=6)

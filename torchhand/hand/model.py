@@ -400,9 +400,20 @@ class HandModel(nn.Module):
             params = self.__dict__.get("_parameters")
             if params is not None and "shape_vector" in params:
                 if name in _PRINCIPAL:
-                    return _principal_axes(self.geometry().segment_covariances_local)[_PRINCIPAL.index(name)]
+                    return self._learned_principal_axes()[_PRINCIPAL.index(name)]
                 return getattr(self.geometry(), name)
         return super().__getattr__(name)
+
+    def _learned_principal_axes(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The principal axes of a learnable shape, cached until ``shape_vector`` changes (no gradient)."""
+        v = self._parameters["shape_vector"]
+        key = (v._version, v.data_ptr(), v.dtype, v.device)
+        cached = self.__dict__.get("_principal_cache")
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                cached = (key, _principal_axes(self.geometry().segment_covariances_local))
+            self.__dict__["_principal_cache"] = cached
+        return cached[1]
 
     def geometry(self) -> HandGeometry:
         """The shape tensors the kinematics use (:class:`HandGeometry`): the buffers, or for a learnable shape
