@@ -22,6 +22,7 @@ from torchhand.bench.labels import LabelsBenchConfig
 from torchhand.bench.model import ModelBenchConfig
 from torchhand.bench.observe import ObserveBenchConfig
 from torchhand.bench.prior import PriorBenchConfig
+from torchhand.bench.refiner import RefinerBenchConfig
 from torchhand.bench.startup import REFERENCE, StartupBenchConfig
 from torchhand.bench.timing import (
     QUICK_TIMING,
@@ -100,6 +101,7 @@ def tiny_run(tmp_path_factory):
         "init": InitBenchConfig(frames=2, batch=2, voxel_size=0.006, hull_cameras=3, speed_repeats=1, seq_frames=3,
                                 random_motions=0, corrupt=(1, 1), side_frames=1, basin_frames=1,
                                 basin_angles=(0.0, 180.0), **common),
+        "refiner": RefinerBenchConfig(batch=2, step_batch=2, mode_batch=1, rounds=1, compile_step=False, **common),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -269,6 +271,22 @@ def test_prior_suite(tiny_run):
     assert sampling["samples_per_s"] > 0 and 0 <= sampling["rejection_rate"] < 1 and sampling["rounds"] >= 1
     assert s["plot"] == str(out / "bench_cpu_prior_joints.png") and Path(s["plot"]).stat().st_size > 1000
     assert list(s["targets"]) == ["prior_frac_overlap_gt_2mm<0.01"]
+
+
+def test_refiner_suite(tiny_run):
+    s = tiny_run[0]["suites"]["refiner"]
+    (eager,) = s["throughput"]
+    assert eager["mode"] == "eager" and eager["batch"] == 2 and eager["frames_per_s"] > 0
+    assert 0 <= eager["converged"] <= 1 and eager["mean_err_mm"] > 0
+    (step,) = s["ecm_step"]
+    assert step["eager_ms"] > 0 and step["speedup"] is None
+    modes = [r["mode"] for r in s["backward"]]
+    assert modes == ["none", "implicit", "implicit hessian=gauss-newton", "unroll unroll_steps=1",
+                     "unroll unroll_steps=3"]  # fmt: skip
+    mem = {r["mode"]: r["graph_bytes_per_frame"] for r in s["backward"]}
+    assert mem["none"] == 0 and mem["unroll unroll_steps=3"] > mem["unroll unroll_steps=1"] > 0 and mem["implicit"] > 0
+    assert s["gauss_newton_gradient_error"]["median"] >= 0
+    assert list(s["targets"].values()) == ["not measured (compile_step=False)"]
 
 
 @pytest.mark.slow
