@@ -85,13 +85,14 @@ def test_initialize_recovers_from_a_wrong_start(model):
     assert sum(r["refined_score"] is not None for r in rows) == info.kept.shape[1]
 
 
-def test_initialize_float32_shapes_and_dtype(model32):
+def test_initialize_float32_shapes_and_dtype(device):
+    model32 = HandModel().to(device)
     truth = _truth(model32, 3, seed=2)
     pts, mask, _ = fill_frames(model32, truth)
     mask[2] = False  # a frame without voxels: a finite pose, score 0, flagged empty
     pose, score, info = initialize(model32, pts, mask, TINY)
     assert pose.shape == (3, NUM_PARAMS) and score.shape == (3,)
-    assert pose.dtype == score.dtype == torch.float32 and pose.device == pts.device
+    assert pose.dtype == score.dtype == torch.float32 and pose.device == pts.device == score.device
     assert not pose.requires_grad
     assert info.side == ["right"] * 3
     assert info.starts.shape[:2] == (3, info.kinds.shape[0])

@@ -9,8 +9,9 @@ Sections:
 1. ``single``: ``frames`` single frames, joints from the pose prior, orientation uniform over SO(3)
    (:meth:`torchhand.hand.prior.PosePrior.sample`), as filled-solid voxels and as ``hull_cameras``-camera visual
    hulls (1 px dilation), at ``voxel_size``: :func:`~torchhand.estimate.initialize.initialize` (batches of
-   ``batch``) against :func:`~torchhand.estimate.ecm.ecm` from the true pose; success = final error
-   < ``success_mm``; the median distance between the two fits' keypoints over the successful frames.
+   ``batch``) against :func:`~torchhand.estimate.ecm.ecm` from the true pose with the final stage's settings
+   (the same objective and tolerances; the error of the default tolerances is shown beside it); success = final
+   error < ``success_mm``; the median distance between the two fits' keypoints over the successful frames.
 2. ``speed``: frames/s of :func:`initialize` at batch 1 and ``batch`` (filled solids; median of ``speed_repeats``
    runs, single runs of the batch).
 3. ``sequences``: the wave (first ``seq_frames`` of 50) and ``random_motions`` seeded random motions, solids and
@@ -144,7 +145,12 @@ def _single(model: HandModel, config: InitBenchConfig, dev) -> tuple[list[dict],
         pts, mask = _solids(model, truth, config.voxel_size) if kind == "solids" else _hulls(model, truth, config)
         data[kind] = (pts, mask)
         (auto, _, _), sec = timed_once(lambda p=pts, m=mask: _initialize_batched(model, p, m, config.batch), dev)
-        ref, _, _ = ecm(model, pts, mask, truth)
+        # the ground-truth-started fit with the final stage's settings (the same objective and stopping rule), and
+        # with the tracker's default tolerances for context
+        init_cfg = InitConfig()
+        tight = ECMConfig(tol=init_cfg.final_tol, step_tol=init_cfg.final_step_tol)
+        ref, _, _ = ecm(model, pts, mask, truth, config=tight)
+        ref_default, _, _ = ecm(model, pts, mask, truth)
         err, err_ref = keypoint_error_mm(model, auto, kt), keypoint_error_mm(model, ref, kt)
         ok = err < config.success_mm
         diff = (model.keypoints(auto) - model.keypoints(ref)).norm(dim=-1).mean(-1) * 1e3
@@ -157,6 +163,7 @@ def _single(model: HandModel, config: InitBenchConfig, dev) -> tuple[list[dict],
                 "gt_start_success_rate": (err_ref < config.success_mm).float().mean().item(),
                 "median_err_mm": err.median().item(),
                 "gt_start_median_err_mm": err_ref.median().item(),
+                "gt_start_default_tol_median_err_mm": keypoint_error_mm(model, ref_default, kt).median().item(),
                 "median_diff_to_gt_start_mm": diff[ok].median().item() if bool(ok.any()) else None,
                 "s_per_frame": sec / config.frames,
             }
