@@ -7,6 +7,7 @@ from torch.autograd import gradcheck, gradgradcheck
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
 from torchhand.estimate.ecm import initial_log_weights
 from torchhand.estimate.mixture import e_step, outlier_log_density
+from torchhand.hand.model import HandModel
 from torchhand.nn.loss import MixtureLoss, mixture_loglik, mixture_nll
 
 from .conftest import fill_frames, random_poses
@@ -181,3 +182,29 @@ def test_bad_input(model64, model32):
         mixture_nll(model64, pose, points, mask, extra_variance=-1.0)
     with pytest.raises(TorchhandError, match="HandModel"):
         mixture_nll("hand", pose, points, mask)
+
+
+def test_gradcheck_and_gradgradcheck_in_the_learnable_shape():
+    model = HandModel(dtype=torch.float64, learnable_shape=True)
+    pose, points, mask = _frames(model, 1, keep=10, jitter=1e-3)
+    pose = pose.detach()
+    base = model.shape_vector.detach().clone()
+
+    def loss(v):  # the loss as a function of the shape vector (substituted for the parameter)
+        return torch.func.functional_call(_LossOf(model, pose, points, mask), {"model.shape_vector": v}, ())
+
+    v = base.clone().requires_grad_()
+    assert not torch.equal(loss(base), loss(base * 1.01))  # the substitution reaches the loss
+    assert gradcheck(loss, (v,), fast_mode=True)
+    assert gradgradcheck(loss, (v,), fast_mode=True)
+    (g,) = torch.autograd.grad(mixture_nll(model, pose, points, mask).sum(), model.shape_vector)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
+class _LossOf(torch.nn.Module):
+    def __init__(self, model, pose, points, mask):
+        super().__init__()
+        self.model, self.pose, self.points, self.mask = model, pose, points, mask
+
+    def forward(self):
+        return mixture_nll(self.model, self.pose, self.points, self.mask)

@@ -23,13 +23,13 @@ palm coordinate by ``start_offset`` m).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import torch
 
 from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, print_table, print_targets, sync, timed_once
+from torchhand.bench.timing import TimingConfig, check_device, measure, print_table, print_targets, sync, timed_once
 from torchhand.errors import value_checks
 from torchhand.estimate.ecm import ECMConfig, ecm_step, initial_log_weights
 from torchhand.estimate.mixture import outlier_log_density, voxel_features
@@ -42,12 +42,15 @@ from torchhand.observe import voxels
 __all__ = ["RefinerBenchConfig", "run", "show", "SUITE", "TARGET_STEP_SPEEDUP"]
 
 TARGET_STEP_SPEEDUP = 1.5
+#: one warm-up call, one timed call
+ONE_CALL = TimingConfig(budget_s=1e-6, min_repeats=1, max_repeats=1, warmup=1)
 
 
 @dataclass
 class RefinerBenchConfig(SuiteConfig):
     """Settings of the ``refiner`` suite (see the module doc); ``compile_step=False`` times the ECM iteration
-    eager only (compiling it takes minutes on a small CPU)."""
+    eager only (compiling it takes minutes on a small CPU); ``throughput_timing``: the refiner's calls at the
+    full batch take minutes on a small CPU, so by default one warm-up call and one timed call."""
 
     batch: int = 256
     step_batch: int = 64
@@ -59,6 +62,7 @@ class RefinerBenchConfig(SuiteConfig):
     compile_refiner: bool = False
     compile_step: bool = True
     rounds: int = 7
+    throughput_timing: TimingConfig = field(default_factory=lambda: ONE_CALL)
 
     QUICK: ClassVar[dict] = {"batch": 8, "step_batch": 8, "mode_batch": 2, "rounds": 3}
 
@@ -98,7 +102,7 @@ def _throughput(model, config, dev) -> list[dict]:
                 fn(points, mask, init_pose=start)
                 sync(dev)
                 compile_s = time.perf_counter() - t0
-            out, t = measure(lambda: fn(points, mask, init_pose=start), dev, config.timing)  # noqa: B023
+            out, t = measure(lambda: fn(points, mask, init_pose=start), dev, config.throughput_timing)  # noqa: B023
         err = _kp_err_mm(model, out.pose, truth)
         rows.append({
             "mode": name, "batch": config.batch, "voxels": int(mask.sum(1).float().mean()),
