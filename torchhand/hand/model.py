@@ -174,13 +174,15 @@ class HandGeometry:
     cylinder_radius: torch.Tensor
 
 
-def _cylinder_geometry(vector: torch.Tensor, side: str, frame_names: tuple[str, ...]) -> HandGeometry:
+def _cylinder_geometry(
+    vector: torch.Tensor, side: str, frame_names: tuple[str, ...], index: torch.Tensor
+) -> HandGeometry:
     """:class:`HandGeometry` of a shape vector ``(52,)`` by :func:`~torchhand.hand.shape.shape_geometry`: the
-    moments of each segment's cylinders combined by volume, as :meth:`HandDescription.segment_moments` does."""
+    moments of each segment's cylinders combined by volume, as :meth:`HandDescription.segment_moments` does.
+    ``index (P,)``: the segment of each cylinder (the model's ``cylinder_segment``, on the vector's device)."""
     offsets, cylinders = shape_geometry(vector, side)
     eye4 = torch.eye(4, dtype=vector.dtype, device=vector.device)
     chain_offsets = torch.stack([offsets.get(name, eye4) for name in frame_names])
-    seg = [SEGMENT_NAMES.index(c[0]) for c in cylinders]
     centre = torch.stack([c[1] for c in cylinders])  # (P, 3)
     R = torch.stack([c[2] for c in cylinders])  # (P, 3, 3)
     radius = torch.stack([c[3] for c in cylinders])  # (P,)
@@ -188,7 +190,6 @@ def _cylinder_geometry(vector: torch.Tensor, side: str, frame_names: tuple[str, 
     vol = math.pi * radius * radius * length
     local = torch.diag_embed(torch.stack([radius * radius / 4, radius * radius / 4, length * length / 12], -1))
     C = R @ local @ R.transpose(-1, -2)
-    index = torch.tensor(seg, device=vector.device)
     zeros = vector.new_zeros(NUM_SEGMENTS)
     volume = zeros.index_add(0, index, vol)
     mean = vector.new_zeros(NUM_SEGMENTS, 3).index_add(0, index, vol[:, None] * centre) / volume[:, None]
@@ -419,7 +420,7 @@ class HandModel(nn.Module):
         """The shape tensors the kinematics use (:class:`HandGeometry`): the buffers, or for a learnable shape
         computed from ``shape_vector`` (differentiable in it)."""
         if self.learnable_shape:
-            return _cylinder_geometry(self.shape_vector, self.side, self.chain.frame_names)
+            return _cylinder_geometry(self.shape_vector, self.side, self.chain.frame_names, self.cylinder_segment)
         return HandGeometry(*(self._buffers[n] for n in _SHAPE_TENSORS))
 
     def hand_shape(self) -> HandShape | None:

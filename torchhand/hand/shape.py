@@ -425,11 +425,13 @@ def shape_geometry(vector, side: str = "right"):
     r = v[15:30].reshape(5, 3)
     bases = v[30:45].reshape(5, 3)
     rpy, wrist, palm_radius = v[45:48], v[48:51], v[51]
+    # constants made on the vector's device (a tensor from a Python list would be a host-to-device copy)
     o = torch.zeros_like(v[0])
     eye = torch.eye(3, dtype=v.dtype, device=v.device)
-    M = torch.diag(v.new_tensor([-1.0, 1.0, 1.0])) if side == "left" else eye
-    cyl_R = M @ v.new_tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) @ M  # Rx(-pi/2), exactly
-    bottom = v.new_tensor([[0.0, 0.0, 0.0, 1.0]])
+    e0, e1, e2 = eye.unbind(0)
+    M = torch.stack([-e0, e1, e2]) if side == "left" else eye
+    cyl_R = M @ torch.stack([e0, e2, -e1]) @ M  # Rx(-pi/2), exactly
+    bottom = torch.cat([torch.zeros_like(v[:3]), torch.ones_like(v[:1])])[None]
 
     def origin(xyz, R=None):
         R = eye if R is None else M @ R @ M
