@@ -12,7 +12,8 @@ palm coordinate by ``start_offset`` m).
 - ``ecm_step``: one ECM iteration (:func:`~torchhand.estimate.ecm.ecm_step`: E-step, weight update, one damped
   Gauss-Newton step of the exact M-step) at ``step_batch`` frames, eager against ``torch.compile(fullgraph=True)``
   (value checks off), with the compile time; the two are timed in alternation (``rounds`` pairs, the speed-up is
-  the median of the pairs' ratios), so a change of the machine's load hits both. Target (issue 11): >= 1.5x.
+  the median of the pairs' ratios; also the ratio of the two minima, the least disturbed calls), so a change of
+  the machine's load hits both. Target (issue 11): >= 1.5x (judged on the median ratio).
 - ``backward``: per mode (``none``, ``implicit`` exact and Gauss-Newton, ``unroll`` with 1 and 3 steps) on
   ``mode_batch`` frames: the bytes autograd saves for backward per frame
   (:func:`torchhand.nn.memory.saved_tensor_bytes`, exact, independent of other processes), forward and backward
@@ -147,12 +148,15 @@ def _ecm_step(model, config, dev) -> dict:
     te_all = torch.tensor([p[0] for p in pairs], dtype=torch.float64)
     row = {"batch": config.step_batch, "voxels": int(mask.sum(1).float().mean()),
            "eager_ms": te_all.median().item() * 1e3, "compiled_ms": None, "speedup": None, "speedup_min": None,
-           "speedup_max": None, "compile_s": compile_s, "max_pose_diff": diff, "rounds": len(pairs)}  # fmt: skip
+           "speedup_max": None, "eager_min_ms": te_all.min().item() * 1e3, "compiled_min_ms": None,
+           "speedup_of_minima": None, "compile_s": compile_s, "max_pose_diff": diff, "rounds": len(pairs)}  # fmt: skip
     if compiled is not None:
         tc_all = torch.tensor([p[1] for p in pairs], dtype=torch.float64)
         ratio = te_all / tc_all
         row.update(compiled_ms=tc_all.median().item() * 1e3, speedup=ratio.median().item(),
-                   speedup_min=ratio.min().item(), speedup_max=ratio.max().item())  # fmt: skip
+                   speedup_min=ratio.min().item(), speedup_max=ratio.max().item(),
+                   eager_min_ms=te_all.min().item() * 1e3, compiled_min_ms=tc_all.min().item() * 1e3,
+                   speedup_of_minima=(te_all.min() / tc_all.min()).item())  # fmt: skip
     return row
 
 
@@ -205,8 +209,8 @@ def show(result: dict) -> None:
     cols = ["mode", "batch", "voxels", "frames_per_s", "call_s", "call_s_iqr", "repeats", "compile_s", "converged",
             "mean_err_mm", "frac_below_5mm"]  # fmt: skip
     print_table(result["throughput"], cols, title="\nrefiner throughput (backward='none', rough starts)")
-    cols = ["batch", "voxels", "eager_ms", "compiled_ms", "speedup", "speedup_min", "speedup_max", "compile_s",
-            "max_pose_diff", "rounds"]  # fmt: skip
+    cols = ["batch", "voxels", "eager_ms", "compiled_ms", "speedup", "speedup_min", "speedup_max", "eager_min_ms",
+            "compiled_min_ms", "speedup_of_minima", "compile_s", "max_pose_diff", "rounds"]  # fmt: skip
     print_table(result["ecm_step"], cols, title="\none ECM iteration (ecm_step): eager vs torch.compile(fullgraph)")
     cols = ["mode", "batch", "graph_bytes_per_frame", "forward_s_per_frame", "backward_s_per_frame", "converged",
             "mean_err_mm"]  # fmt: skip

@@ -200,11 +200,12 @@ def newton_polish(
     Each iteration takes the exact Hessian (:func:`hessian`), a Newton step on the free parameters (those on a
     limit with the gradient pushing outwards are held) and halves it until ``fn`` does not rise (at most 10
     times, else the frame keeps its point). A frame has converged once its step is below ``tol`` (default: 1e-10
-    in float64, 1e-4 in float32) or no shortened step lowers ``fn`` (a minimum to the precision ``fn`` is
-    computed with); all stop once every frame has. Returns ``x (B, 27)``, ``converged (B,)`` and the iterations
-    ``(B,)``.
+    in float64, 1e-4 in float32) or no shortened step lowers ``fn`` by more than ten roundings of it (a minimum
+    to the precision ``fn`` is computed with); all stop once every frame has. Returns ``x (B, 27)``,
+    ``converged (B,)`` and the iterations ``(B,)``.
     """
     tol = tol if tol is not None else (1e-10 if x.dtype == torch.float64 else 1e-4)
+    ftol = 10 * torch.finfo(x.dtype).eps
     B = x.shape[0]
     converged = torch.zeros(B, dtype=torch.bool, device=x.device)
     iterations = torch.zeros(B, dtype=torch.long, device=x.device)
@@ -226,8 +227,10 @@ def newton_polish(
                 break
         moved = (step.abs() * (~converged)[:, None]).amax(-1)
         iterations = iterations + (~converged).long()
-        # no decrease along the step, even 1000x shortened: a minimum to the precision fn is computed with
-        converged = converged | (moved < tol) | ~accepted
+        # no decrease along the step, even 1000x shortened, or one within the rounding of fn: a minimum to the
+        # precision fn is computed with
+        flat = (f - fn(x)) <= ftol * f.abs()
+        converged = converged | (moved < tol) | ~accepted | flat
         if bool(converged.all()):
             break
     return x, converged, iterations
