@@ -236,6 +236,19 @@ def test_learnable_shape_gradcheck_full():
     assert torch.autograd.gradgradcheck(some, (sub.clone().requires_grad_(True),))
 
 
+def test_vmap_over_hands():
+    """One hand per pose: vmap over shape vectors and poses through functional_call, as separate models give."""
+    m = HandModel(learnable_shape=True, dtype=torch.float64)
+    scales = (0.9, 1.0, 1.2)
+    V = torch.stack([HandShape().scaled(s).to_vector() for s in scales])
+    P = random_poses(m, 3, seed=14)
+    with value_checks(False):
+        k = torch.func.vmap(lambda v, p: functional_call(m, {"shape_vector": v}, (p,)).keypoints)(V, P)
+    for i, s in enumerate(scales):
+        one = HandModel.from_shape(HandShape().scaled(s), dtype=torch.float64, learnable_shape=True)
+        torch.testing.assert_close(k[i], one.keypoints(P[i]), rtol=0, atol=1e-15)
+
+
 def test_learnable_state_dict_round_trips():
     """A learnable hand and a fixed one load each other's state_dicts (the learnable one saves the derived
     tensors too); a trained shape vector carries over."""

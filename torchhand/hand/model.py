@@ -233,7 +233,9 @@ class HandModel(nn.Module):
     ``model.segment_covariances_local`` etc. are differentiable in it to any order: ``loss.backward()`` leaves
     the gradient in ``model.shape_vector.grad``, or take ``torch.autograd.grad(loss, model.shape_vector)``.
     The principal axes (``segment_variances``, ``segment_axes_local``, used by the estimator's M-step) are
-    computed from it without gradient. :meth:`hand_shape` gives the current :class:`HandShape`.
+    computed from it without gradient. :meth:`hand_shape` gives the current :class:`HandShape`. One hand per pose:
+    ``torch.func.vmap(lambda v, p: torch.func.functional_call(model, {"shape_vector": v}, (p,)).keypoints)(V, P)``
+    with shape vectors ``V (B, 52)`` and poses ``P (B, 27)`` (value checks off).
 
     **torch-native.** Forward kinematics is plain tensor code (:func:`~torchhand.hand.kinematics.chain_transforms`
     on the chain pytorch-kinematics parsed; ``backend="pk"`` runs pytorch-kinematics' own kernel, bit-identical).
