@@ -166,3 +166,10 @@ def test_e_step_is_differentiable_and_equals_the_inplace_path():
     args = (pts.clone().requires_grad_(), means.clone().requires_grad_())
     assert torch.autograd.gradcheck(f, args, fast_mode=True)
     assert torch.autograd.gradgradcheck(f, args, fast_mode=True)
+
+
+def test_outlier_density_without_voxel_slots():
+    """``N = 0`` (every voxel dropped): the box of an empty frame, as for a frame whose mask is all False."""
+    empty = outlier_log_density(torch.zeros(2, 0, 3), torch.zeros(2, 0, dtype=torch.bool))
+    masked = outlier_log_density(torch.ones(2, 1, 3), torch.zeros(2, 1, dtype=torch.bool))
+    assert empty.shape == (2,) and torch.allclose(empty, masked)

@@ -93,7 +93,10 @@ def log_gaussians_kn(
 
 
 def outlier_log_density(points: torch.Tensor, mask: torch.Tensor, margin: float = 0.01) -> torch.Tensor:
-    """Log of a uniform density ``(B,)`` over each frame's voxel bounding box, grown by ``margin`` metres."""
+    """Log of a uniform density ``(B,)`` over each frame's voxel bounding box, grown by ``margin`` metres (a frame
+    without voxels, also ``N = 0``, has the box of edge ``2 margin``)."""
+    if points.shape[1] == 0:
+        return points.new_full(points.shape[:1], -3 * math.log(2 * margin))
     big = torch.finfo(points.dtype).max
     lo = torch.where(mask[..., None], points, big).amin(1)
     hi = torch.where(mask[..., None], points, -big).amax(1)
