@@ -196,7 +196,7 @@ CASES = [
     ("track-non-rigid", "track {i}/nonrigid.h5 --out {o}/r.h5", "rotation block"),
     ("track-param-names", "track {i}/params.h5 --out {o}/r.h5", "'param_names' is not the hand model's"),
     ("track-bad-stored-hand", "track {i}/bad_hand.h5 --out {o}/r.h5", "'hand_shape' is not a usable hand"),
-    ("track-no-pose", "track {i}/no_pose.h5 --out {o}/r.h5", "no /pose ground truth"),
+    ("track-no-pose", "track {i}/no_pose.h5 --init pose --out {o}/r.h5", "no /pose ground truth"),
     ("track-a-result-file", "track {i}/result.h5 --out {o}/r.h5", "'format' is 'torchhand.result'"),
     # track: the wrong hand
     ("track-other-side", "track {i}/seq.h5 --out {o}/r.h5 --side left", "the side asked for is left"),
