@@ -13,5 +13,5 @@ fi
 if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   .venv/bin/python -m pip install -q "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
 fi
-.venv/bin/python -m pip install -q -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -m pip install -q -e ".[dev,view]" 2>&1 | grep -v "^WARNING: Location" || true
 .venv/bin/python -c "import torchhand, torch, kornia, pytorch_kinematics, h5py; print('torchhand', torchhand.__version__, 'torch', torch.__version__)"

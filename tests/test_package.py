@@ -146,7 +146,7 @@ def test_import_and_help_are_cheap():
         "import sys, json, torchhand\n"
         "from torchhand.cli import build_parser\n"
         "build_parser().format_help()\n"
-        "heavy = ('h5py', 'kornia', 'matplotlib', 'pytorch_kinematics')\n"
+        "heavy = ('h5py', 'kornia', 'matplotlib', 'pytorch_kinematics', 'rerun', 'datafusion')\n"
         "print(json.dumps(sorted(m for m in heavy if m in sys.modules)))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)

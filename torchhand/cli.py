@@ -436,6 +436,7 @@ def _add_demo(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=50, help="frames of the wave to use (5 to 50)")
     p.add_argument("--voxel-size", type=float, default=0.003)
     p.add_argument("--cameras", type=int, default=8)
+    p.add_argument("--view", action="store_true", help="also record OUT/demo.rrd for rerun (extra torchhand[view])")
 
 
 def _run_demo(args: argparse.Namespace) -> int:
@@ -446,7 +447,30 @@ def _run_demo(args: argparse.Namespace) -> int:
     if args.cameras < 2:
         raise CliError(f"--cameras must be >= 2, got {args.cameras}")
     _check_voxel_size(args.voxel_size)
-    run_demo(DemoConfig(args.out, args.device, args.frames, args.voxel_size, args.cameras))
+    run_demo(DemoConfig(args.out, args.device, args.frames, args.voxel_size, args.cameras, view=args.view))
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------- view
+def _add_view(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", metavar="SEQ.h5", help="a sequence file (voxels, cameras, silhouettes, ground truth)")
+    p.add_argument("results", nargs="*", metavar="RESULT.h5", help="result files of it (shown side by side)")
+    p.add_argument("--save", metavar="OUT.rrd", help="write a recording for a viewer elsewhere (default: spawn one)")
+    p.add_argument("--frames", metavar="A:B", help="a frame range, Python slice syntax (default all)")
+    p.add_argument("--sigma", type=float, default=2.0, help="ellipsoid size in standard deviations")
+    p.add_argument("--no-silhouettes", action="store_true", help="leave the silhouette images out")
+
+
+def _run_view(args: argparse.Namespace) -> int:
+    from torchhand.view import ViewConfig, view
+
+    if not args.sigma > 0:
+        raise CliError(f"--sigma must be > 0, got {args.sigma}")
+    cfg = ViewConfig(args.sequence, list(args.results), args.save, args.frames, args.sigma, not args.no_silhouettes)
+    info = view(cfg)
+    where = f"wrote {info['save']}" if info["save"] else "sent to the viewer"
+    names = ", ".join(info["results"]) or "no results"
+    print(f"{where}: {info['frames']} frames, {info['cameras']} cameras, results: {names}")
     return 0
 
 
@@ -559,6 +583,12 @@ COMMANDS = [
     ),
     ("eval", "track many sequence files and score them against ground truth -> REPORT_DIR", _add_eval, _run_eval),
     ("generate", "synthetic training labels in shards, resumable (torchrun too) -> DIR", _add_generate, _run_generate),
+    (
+        "view",
+        "show a sequence and its results in 3D with rerun (extra torchhand[view]) or save OUT.rrd",
+        _add_view,
+        _run_view,
+    ),
 ]
 
 

@@ -2,7 +2,7 @@
 
 Simulates the paper's 50-frame wave twice (filled-cylinder voxels; silhouettes from 8 cameras carved into a
 visual hull), tracks both with the exact and the paper M-step, prints a table and writes figures and
-``results.json``.
+``results.json``; with ``view`` also ``demo.rrd``, a rerun recording of every fit (:mod:`torchhand.view`).
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ __all__ = ["DemoConfig", "run_demo"]
 @dataclass
 class DemoConfig:
     """Settings of :func:`run_demo`: output folder, device, frames of the wave (5 to 50), voxel edge (m), cameras
-    and their image size (pixels) for the hull, and the M-steps to compare."""
+    and their image size (pixels) for the hull, the M-steps to compare, and whether to record ``demo.rrd`` (needs
+    the extra ``torchhand[view]``)."""
 
     out: str = "demo_out"
     device: str = "cpu"
@@ -39,6 +40,7 @@ class DemoConfig:
     cameras: int = 8
     resolution: int = 256
     methods: tuple[str, ...] = ("exact", "paper")
+    view: bool = False
 
 
 def run_demo(config: DemoConfig) -> dict:
@@ -50,6 +52,8 @@ def run_demo(config: DemoConfig) -> dict:
     from torchhand import viz
 
     dev = check_device(config.device)
+    if config.view:
+        viz.import_rerun()  # the extra is missing: say so before any work
     check_output(config.out, folder=True, what="--out")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -57,7 +61,7 @@ def run_demo(config: DemoConfig) -> dict:
     gt = motions.wave(model, 50)[: config.frames]
     steps = tqdm(total=2 + 2 * len(config.methods), desc="demo", unit="step")
     steps.set_postfix_str("filled cylinders")
-    pts, mask, _ = simulate_voxels(model, gt, SimulationConfig(voxel_size=config.voxel_size))
+    pts, mask, labels = simulate_voxels(model, gt, SimulationConfig(voxel_size=config.voxel_size))
     steps.update()
     steps.set_postfix_str(f"{config.cameras} silhouettes -> visual hull")
     rig = default_rig(config.cameras, resolution=config.resolution, dtype=model.dtype, device=dev)
@@ -114,6 +118,9 @@ def run_demo(config: DemoConfig) -> dict:
             out / "keypoint_error.png",
         ),
     }  # fmt: skip
+    recording = (
+        _record(out / "demo.rrd", model, gt, pts, mask, labels, hull, hmask, rig, sil, tracks) if config.view else None
+    )
     results = {
         "format": "torchhand.demo",
         "frames": config.frames,
@@ -125,6 +132,35 @@ def run_demo(config: DemoConfig) -> dict:
         "figures": {k: str(v) for k, v in figs.items()},
         "machine": machine_info(),
     }
+    if recording is not None:
+        results["recording"] = str(recording)
     atomic_write_text(out / "results.json", json.dumps(results, indent=2, allow_nan=False) + "\n")
     print(f"\nwrote {out / 'results.json'} and figures: " + ", ".join(str(p) for p in figs.values()))
+    if recording is not None:
+        print(f"wrote {recording}: open it with `rerun {recording}`")
     return results
+
+
+def _record(path, model, gt, pts, mask, labels, hull, hmask, rig, sil, tracks) -> Path:
+    """``demo.rrd``: the labelled cylinder voxels, the truth, the rig with its silhouettes and every fit (the hull
+    fits with the hull's voxels, coloured by their responsibilities), one 3D view per fit."""
+    from torchhand import viz
+    from torchhand.view import log_cameras, make_blueprint, record
+
+    names = {key: f"{'cylinders' if key[0] == 'cylinders' else 'hull'}_{key[1]}" for key in tracks}
+    frames = list(range(gt.shape[0]))
+    truth = model.keypoints(gt).cpu()
+
+    def log(rec) -> None:
+        viz.log_segment_annotations(rec)
+        log_cameras(rig, sil, frames, recording=rec)
+        for t in frames:
+            viz.log_frame(t, pts[t].cpu(), mask[t].cpu(), labels=labels[t].cpu(), true_keypoints=truth[t], name="input",
+                          recording=rec)  # fmt: skip
+        for key, res in tracks.items():
+            voxels = key[0] != "cylinders"
+            viz.log_result(res.sequence(0), model, hull.cpu() if voxels else None, hmask.cpu() if voxels else None,
+                           true_keypoints=truth, name=names[key], truth=False, recording=rec)  # fmt: skip
+
+    record(log, path, make_blueprint(list(names.values()), rig.num_cameras))
+    return Path(path)
