@@ -20,7 +20,6 @@ Shapes: B frames, C cameras per frame, H/W image size, N hull points (padded).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from torchhand.errors import DTypeError, ObservationError, TorchhandError, check_shape, check_tensor
 from torchhand.observe.morphology import dilate as dilate_silhouettes
@@ -32,8 +31,8 @@ LATTICE_LEVELS = 4
 # margin (pixels) around a block's projected rectangle: covers the round-off between the block test (float64)
 # and the point test (the rig's dtype)
 _PIXEL_MARGIN = 1e-2
-# points tested per chunk and frame (bounds the working memory)
-_CHUNK = 1 << 15
+# point-camera pairs tested per chunk (bounds the working memory to a few tens of MB)
+_CHUNK = 1 << 21
 #: blocks of this many points per side are not split further but tested point by point: below it a block test
 #: (8 projected corners) costs more than it saves
 POINT_BLOCK = 4
@@ -80,7 +79,7 @@ def _block_keep(
     if n == 0:
         return torch.zeros(0, dtype=torch.bool, device=first.device)
     B, C = M.shape[:2]
-    H, W = integral.shape[-2] - 1, integral.shape[-1] - 1
+    H, W = integral.shape[-2:]
     sel = torch.tensor(
         [[i, j, kk] for i in (0, 1) for j in (0, 1) for kk in (0, 1)], dtype=torch.bool, device=first.device
     )
@@ -98,12 +97,13 @@ def _block_keep(
     q0 = torch.ceil(v.amin(-1) - _PIXEL_MARGIN - 0.5).clamp(-1, H).long()
     q1 = torch.floor(v.amax(-1) + _PIXEL_MARGIN + 0.5).clamp(-1, H).long()
     nonempty = (p0 <= p1) & (q0 <= q1) & (p1 >= 0) & (p0 <= W - 1) & (q1 >= 0) & (q0 <= H - 1)
-    p0, p1 = p0.clamp(0, W - 1), p1.clamp(0, W - 1) + 1
-    q0, q1 = q0.clamp(0, H - 1), q1.clamp(0, H - 1) + 1
+    p0, p1 = p0.clamp(0, W - 1) - 1, p1.clamp(0, W - 1)  # the rectangle's pixels: (p0, p1] x (q0, q1]
+    q0, q1 = q0.clamp(0, H - 1) - 1, q1.clamp(0, H - 1)
     flat = integral.view(B, C, -1)
 
-    def at(q: torch.Tensor, pp: torch.Tensor) -> torch.Tensor:
-        return flat.gather(2, q * (W + 1) + pp)
+    def at(q: torch.Tensor, pp: torch.Tensor) -> torch.Tensor:  # the inclusive sum up to (q, pp); 0 before
+        got = flat.gather(2, q.clamp_min(0) * W + pp.clamp_min(0))
+        return torch.where((q >= 0) & (pp >= 0), got, 0)
 
     count = at(q1, p1) - at(q0, p1) - at(q1, p0) + at(q0, p0)
     hit = straddle | ((zmin > 0) & nonempty & (count > 0))
@@ -126,8 +126,9 @@ def _point_keep(
     pad, slot = _grouped((idx.double() * vs).to(M.dtype), frame, B)  # (B, n_max, 3)
     flat = sil.view(B, C, H * W)
     votes = []
-    for s0 in range(0, pad.shape[1], _CHUNK):
-        p = _homogeneous(pad[:, s0 : s0 + _CHUNK], M, k)  # (B, C, n, 3)
+    cols = max(256, _CHUNK // max(1, B * C))
+    for s0 in range(0, pad.shape[1], cols):
+        p = _homogeneous(pad[:, s0 : s0 + cols], M, k)  # (B, C, n, 3)
         z = p[..., 2]
         zs = torch.where(z > 0, z, torch.ones_like(z))
         u, v = torch.round(p[..., 0] / zs), torch.round(p[..., 1] / zs)
@@ -234,7 +235,7 @@ def carve_lattice(
     ijk = torch.stack([local // (nbf[:, 1] * nbf[:, 2]), (local // nbf[:, 2]) % nbf[:, 1], local % nbf[:, 2]], -1)
     first = i_lo.index_select(0, frame) + size * ijk
     if size > 1:
-        integral = F.pad(sil.to(torch.int32).cumsum(-1).cumsum(-2), (1, 0, 1, 0))  # (B, C, H+1, W+1)
+        integral = sil.cumsum(-1, dtype=torch.int32).cumsum(-2)  # (B, C, H, W) inclusive pixel counts
         while True:
             last = torch.minimum(first + size - 1, i_hi.index_select(0, frame))  # blocks cut by the box's edge
             keep = _block_keep(first, last, frame, M64, k64, integral, vs, m)
