@@ -191,6 +191,10 @@ def test_view_command_writes_a_recording(wave, tmp_path, capsys):
     img = table.column("/world/cameras/cam1/image:Image:buffer").to_pylist()[0]
     np.testing.assert_array_equal(np.asarray(img[0], dtype=np.uint8), seq.silhouettes[1, 1].numpy().ravel() * 255)
     assert len(_reader()(out).blueprints()) == 1  # the side-by-side layout travels with the recording
+    # and the viewer's own loader accepts the file
+    check = subprocess.run([sys.executable, "-m", "rerun_cli", "rrd", "verify", str(out)], capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+    assert check.returncode == 0, check.stderr
 
 
 def test_view_command_errors(wave, tmp_path, capsys):
