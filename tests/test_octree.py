@@ -111,3 +111,25 @@ def test_silhouette_noise_per_sample(scene):
     blank = silhouette_noise(sil, missing_camera=torch.tensor([-1, 0, 4]))
     assert torch.equal(blank[0], sil[0]) and not blank[1, 0].any() and not blank[2, 4].any()
     assert torch.equal(blank[1, 1:], sil[1, 1:])
+
+
+def test_any_silhouettes_give_the_exhaustive_result(scene):
+    # the block test is conservative for any images: blobs at the borders and corners, an empty camera
+    g = torch.Generator().manual_seed(1)
+    sil = torch.zeros_like(scene["sil"])
+    B, C, H, W = sil.shape
+    for b in range(B):
+        for c in range(C):
+            r, q = int(torch.randint(H - 8, (1,), generator=g)), int(torch.randint(W - 8, (1,), generator=g))
+            sil[b, c, r : r + 30, q : q + 40] = True
+    sil[0, :, -5:, -5:] = True  # the bottom-right corner
+    sil[1, :, :3, :] = True  # the top rows
+    sil[2, 4] = False  # an empty camera, left out by the frame's camera count
+    sil |= torch.rand(sil.shape, generator=g) < 0.01
+    need = torch.tensor([3, 3, 3])
+    args = (sil, scene["K"], scene["T"], VS, scene["lo"], scene["hi"], need)
+    ref = carve_lattice(*args, levels=0)
+    assert int(ref[1].sum()) > 100  # blobs seen by three cameras carve something
+    for levels in (2, 4):
+        got = carve_lattice(*args, levels=levels)
+        assert all(torch.equal(a, b) for a, b in zip(ref, got))

@@ -66,7 +66,7 @@ def _block_keep(
     frame: torch.Tensor,
     M: torch.Tensor,
     k: torch.Tensor,
-    integral: torch.Tensor,
+    window: tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, int],
     voxel_size: float,
     m: torch.Tensor,
 ) -> torch.Tensor:
@@ -79,7 +79,8 @@ def _block_keep(
     if n == 0:
         return torch.zeros(0, dtype=torch.bool, device=first.device)
     B, C = M.shape[:2]
-    H, W = integral.shape[-2:]
+    integral, row0, col0, H, W = window
+    h, w = integral.shape[-2:]
     sel = torch.tensor(
         [[i, j, kk] for i in (0, 1) for j in (0, 1) for kk in (0, 1)], dtype=torch.bool, device=first.device
     )
@@ -97,17 +98,40 @@ def _block_keep(
     q0 = torch.ceil(v.amin(-1) - _PIXEL_MARGIN - 0.5).clamp(-1, H).long()
     q1 = torch.floor(v.amax(-1) + _PIXEL_MARGIN + 0.5).clamp(-1, H).long()
     nonempty = (p0 <= p1) & (q0 <= q1) & (p1 >= 0) & (p0 <= W - 1) & (q1 >= 0) & (q0 <= H - 1)
-    p0, p1 = p0.clamp(0, W - 1) - 1, p1.clamp(0, W - 1)  # the rectangle's pixels: (p0, p1] x (q0, q1]
-    q0, q1 = q0.clamp(0, H - 1) - 1, q1.clamp(0, H - 1)
+    # the rectangle's pixels (p0, p1] x (q0, q1], in the window's coordinates (no pixel is on outside it)
+    c0, r0 = col0[..., None], row0[..., None]
+    p0, p1 = ((p0.clamp(0, W - 1) - 1 - c0).clamp(-1, w - 1), (p1.clamp(0, W - 1) - c0).clamp(-1, w - 1))
+    q0, q1 = ((q0.clamp(0, H - 1) - 1 - r0).clamp(-1, h - 1), (q1.clamp(0, H - 1) - r0).clamp(-1, h - 1))
     flat = integral.view(B, C, -1)
 
     def at(q: torch.Tensor, pp: torch.Tensor) -> torch.Tensor:  # the inclusive sum up to (q, pp); 0 before
-        got = flat.gather(2, q.clamp_min(0) * W + pp.clamp_min(0))
+        got = flat.gather(2, q.clamp_min(0) * w + pp.clamp_min(0))
         return torch.where((q >= 0) & (pp >= 0), got, 0)
 
     count = at(q1, p1) - at(q0, p1) - at(q1, p0) + at(q0, p0)
     hit = straddle | ((zmin > 0) & nonempty & (count > 0))
     return (hit.sum(1) >= m[:, None])[frame, slot]
+
+
+def _silhouette_window(sil: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, int]:
+    """Inclusive pixel counts (an integral image) of each silhouette ``(B, C, H, W)`` over one window size that
+    holds every silhouette's bounding box (hands cover a few percent of their images), the window's first row and
+    column in each image ``(B, C)``, and the image size."""
+    B, C, H, W = sil.shape
+
+    def span(on: torch.Tensor, n: int) -> tuple[torch.Tensor, int]:
+        idx = torch.arange(n, device=sil.device)
+        first = torch.where(on, idx, n).amin(-1)
+        last = torch.where(on, idx, -1).amax(-1)
+        size = int((last - first + 1).clamp_min(1).max()) if on.numel() else 1
+        return first.clamp_max(n - size), size  # the window stays inside the image
+
+    row0, h = span(sil.any(-1), H)
+    col0, w = span(sil.any(-2), W)
+    rows = row0[..., None] + torch.arange(h, device=sil.device)  # (B, C, h)
+    cols = col0[..., None] + torch.arange(w, device=sil.device)  # (B, C, w)
+    crop = sil.gather(2, rows[..., None].expand(B, C, h, W)).gather(3, cols[:, :, None, :].expand(B, C, h, w))
+    return crop.cumsum(-1, dtype=torch.int32).cumsum(-2), row0, col0, H, W
 
 
 def _point_keep(
@@ -235,10 +259,10 @@ def carve_lattice(
     ijk = torch.stack([local // (nbf[:, 1] * nbf[:, 2]), (local // nbf[:, 2]) % nbf[:, 1], local % nbf[:, 2]], -1)
     first = i_lo.index_select(0, frame) + size * ijk
     if size > 1:
-        integral = sil.cumsum(-1, dtype=torch.int32).cumsum(-2)  # (B, C, H, W) inclusive pixel counts
+        window = _silhouette_window(sil)
         while True:
             last = torch.minimum(first + size - 1, i_hi.index_select(0, frame))  # blocks cut by the box's edge
-            keep = _block_keep(first, last, frame, M64, k64, integral, vs, m)
+            keep = _block_keep(first, last, frame, M64, k64, window, vs, m)
             first, frame = first[keep], frame[keep]
             if size <= POINT_BLOCK:
                 first, frame = _expand(first, frame, size, 1, i_hi)
