@@ -95,6 +95,13 @@ def _add_simulate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--distance", type=float, default=0.45, help="camera distance from the hand (m)")
     p.add_argument("--voxel-size", type=float, default=0.003, help="metres")
     p.add_argument("--voxels", choices=["cylinders", "hull", "none"], default="cylinders")
+    p.add_argument(
+        "--hand-model",
+        choices=["cylinders", "realistic"],
+        default="cylinders",
+        help="the observed hand: the model's cylinders, or a smooth realistic surface on the same skeleton "
+        "(torchhand.observe.realistic; --voxels cylinders then fills it)",
+    )
     p.add_argument("--hand", help="hand file: a URDF or a HandShape JSON")
     p.add_argument("--side", choices=["right", "left"], default="right")
     n = p.add_argument_group("noise")
@@ -171,7 +178,7 @@ def _simulation_config(args: argparse.Namespace):
             voxel_size=args.voxel_size, voxels=args.voxels, cameras=args.cameras, resolution=args.resolution,
             distance=args.distance, jitter=args.jitter, outliers=args.outliers, drop=args.drop, wrist=args.wrist,
             erode=args.erode, dilate=args.dilate, flip=args.flip, missing_camera=args.missing_camera,
-            min_cameras=args.min_cameras, seed=args.seed,
+            min_cameras=args.min_cameras, seed=args.seed, hand_model=args.hand_model,
         )  # fmt: skip
     except TorchhandError as e:  # name the flag: "voxel_size: ..." -> "--voxel-size: ..."
         raise CliError(_flag_message(str(e))) from None

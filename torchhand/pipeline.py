@@ -404,7 +404,9 @@ def simulate_sequence(
     the CPU in the file's dtypes; the observations of :func:`torchhand.observe.simulate.simulate_observations`.
 
     Its ``meta`` records the hand (:meth:`HandSpec.attrs`): ``hand``, the model's spec by default
-    (:meth:`HandSpec.of_model`; pass the spec the model was built from to store its shape), and ``voxels``.
+    (:meth:`HandSpec.of_model`; pass the spec the model was built from to store its shape), ``voxels`` and,
+    for ``config.hand_model="realistic"``, ``hand_model`` (its keypoints are the model's skeleton's, the realistic
+    hand's joint centres).
     """
     config = config or SimulationConfig()
     hand = hand if hand is not None else HandSpec.of_model(model)
@@ -423,5 +425,11 @@ def simulate_sequence(
         pose=poses.float().cpu(),
         keypoints=model.keypoints(poses).float().cpu(),
         param_names=list(model.param_names),
-        meta={**hand.attrs(), "voxels": config.voxels},
+        meta={**hand.attrs(), "voxels": config.voxels, **_hand_model_meta(config)},
     )
+
+
+def _hand_model_meta(config: SimulationConfig) -> dict:
+    """``{"hand_model": "realistic"}`` for a simulation of the realistic hand; nothing for the default cylinders
+    (their files stay as they were)."""
+    return {} if config.hand_model == "cylinders" else {"hand_model": config.hand_model}

@@ -25,6 +25,7 @@ from torchhand.observe.sfs import ProjectionCache, carve, occupancy_to_points
 __all__ = [
     "MAX_VOXEL_SIZE",
     "check_voxel_size",
+    "HAND_MODELS",
     "SimulationConfig",
     "solids",
     "simulate_voxels",
@@ -37,6 +38,9 @@ __all__ = [
     "simulate_observations",
 ]
 
+
+#: the observed hands of :attr:`SimulationConfig.hand_model`
+HAND_MODELS = ("cylinders", "realistic")
 
 #: the largest voxel edge (m) that still resolves a hand: a finger is about 0.02 m thick
 MAX_VOXEL_SIZE = 0.02
@@ -80,6 +84,9 @@ class SimulationConfig:
         min_cameras: carving keeps voxels inside at least this many silhouettes (default: all).
         hull_dilate: silhouette dilation before carving (a conservative hull).
         seed: random seed of all noise.
+        hand_model: what is observed: ``"cylinders"`` (the model's own solids, the default) or ``"realistic"``
+            (the smooth surface of :mod:`torchhand.observe.realistic`, posed by the model's skeleton; no
+            ``wrist``). ``voxels="cylinders"`` then means that hand's filled interior.
     """
 
     voxel_size: float = 0.003
@@ -98,11 +105,16 @@ class SimulationConfig:
     min_cameras: int | None = None
     hull_dilate: int = 1
     seed: int = 0
+    hand_model: str = "cylinders"
 
     def __post_init__(self):
         if self.voxels not in ("cylinders", "hull", "none"):
             raise TorchhandError(f"voxels: expected 'cylinders', 'hull' or 'none', got {self.voxels!r}")
         check_voxel_size(self.voxel_size)
+        if self.hand_model not in HAND_MODELS:
+            raise TorchhandError(f"hand_model: expected one of {HAND_MODELS}, got {self.hand_model!r}")
+        if self.hand_model == "realistic" and self.wrist:
+            raise TorchhandError("wrist: the realistic hand has no forearm blob; expected wrist=False")
         for name in ("cameras", "resolution"):
             _check_range(self, name, 1, None, integer=True)
         if not (isinstance(self.distance, int | float) and math.isfinite(self.distance) and self.distance > 0):
@@ -147,6 +159,12 @@ def simulate_voxels(
     """
     config = config or SimulationConfig()
     g = torch.Generator(device=poses.device).manual_seed(config.seed)
+    if config.hand_model == "realistic":
+        if wrist is not None:
+            raise TorchhandError("wrist: the realistic hand has no forearm blob; expected wrist=None")
+        from torchhand.observe.realistic import realistic_voxels
+
+        return voxel_noise(*realistic_voxels(model, poses, config.voxel_size), config, g)
     valid = None
     if wrist is None:
         start, end, radius, labels = solids(model, poses, config.wrist)
@@ -177,7 +195,17 @@ def render_sequence(
 ) -> torch.Tensor:
     """Binary silhouettes ``(T, C, H, W)`` bool of ``poses (T, 27)`` seen by ``cameras``, with silhouette noise."""
     config = config or SimulationConfig()
+    if config.hand_model == "realistic":
+        return silhouette_noise(_render_realistic_clean(model, poses, cameras), config)
     return silhouette_noise(_render_clean(model, poses, cameras, config.wrist, chunk), config)
+
+
+def _render_realistic_clean(model: HandModel, poses: torch.Tensor, cameras: Cameras) -> torch.Tensor:
+    from torchhand.observe.realistic import realistic_hand, render_realistic
+
+    lo, hi = realistic_hand(model, poses).bounds()
+    check_visibility(cameras, (lo.amin(0), hi.amax(0)))
+    return render_realistic(model, poses, cameras.to(device=poses.device, dtype=poses.dtype))
 
 
 def _render_clean(model: HandModel, poses: torch.Tensor, cameras: Cameras, wrist: bool, chunk: int) -> torch.Tensor:
@@ -329,7 +357,10 @@ def simulate_observations(
         )
     sil = None
     if render_silhouettes or config.voxels == "hull":
-        clean = _render_clean(model, poses, cameras.to(device=poses.device), config.wrist, 8)
+        if config.hand_model == "realistic":
+            clean = _render_realistic_clean(model, poses, cameras.to(device=poses.device))
+        else:
+            clean = _render_clean(model, poses, cameras.to(device=poses.device), config.wrist, 8)
         _warn_coverage(clean, config)
         sil = silhouette_noise(clean, config)
     points = mask = labels = None
