@@ -290,7 +290,8 @@ def render_realistic(
     for f in range(T):
         one = hand.take(torch.tensor([f], device=device))
         # coarse cull: cells of edge `step` whose centre lies within reach of the surface; their projected
-        # discs (widened by a pixel) hold every pixel whose ray can meet the surface
+        # discs (widened by a pixel) hold every pixel whose ray can meet the surface, and each ray is traced
+        # only over the depths of the cells whose discs hold its pixel
         n = (torch.ceil((hi[f] - lo[f]) / step).long() + 1).tolist()
         centre = lo[f] + _lattice(n, device).to(dtype) * step
         reach = _LIPSCHITZ * step / 2 * 3**0.5
@@ -305,22 +306,29 @@ def render_realistic(
             v = K[c, 1, 1] * xc[:, 1] / z + K[c, 1, 2]
             rad = reach * torch.maximum(K[c, 0, 0], K[c, 1, 1]) / z + 1.0
             w = int(torch.ceil(rad.max()))
-            cand = torch.zeros(H + 2 * w + 2, W + 2 * w + 2, dtype=torch.bool, device=device)
+            size = (H + 2 * w + 2) * (W + 2 * w + 2)
+            near = torch.full((size,), float("inf"), dtype=dtype, device=device)
+            far = torch.full((size,), -float("inf"), dtype=dtype, device=device)
+            dist = (centre - centres[c]).norm(dim=-1)
             ui, vi = torch.round(u).long() + w + 1, torch.round(v).long() + w + 1
             ok = (xc[:, 2] > 0) & (ui >= 0) & (ui < W + 2 * w + 2) & (vi >= 0) & (vi < H + 2 * w + 2)
-            ui, vi, rad = ui[ok], vi[ok], rad[ok]
+            ui, vi, rad, dist = ui[ok], vi[ok], rad[ok], dist[ok]
             for dv in range(-w, w + 1):
                 for du in range(-w, w + 1):
                     inr = du * du + dv * dv <= (rad + 0.5) ** 2
                     uu_, vv_ = (ui[inr] + du).clamp(0, W + 2 * w + 1), (vi[inr] + dv).clamp(0, H + 2 * w + 1)
-                    cand[vv_, uu_] = True
-            cand = cand[w + 1 : w + 1 + H, w + 1 : w + 1 + W].reshape(-1)
+                    flat = vv_ * (W + 2 * w + 2) + uu_
+                    near.scatter_reduce_(0, flat, dist[inr] - reach, "amin")
+                    far.scatter_reduce_(0, flat, dist[inr] + reach, "amax")
+            # a ray meeting a cell's reach ball does so at a distance within `reach` of the cell centre's
+            near = near.view(H + 2 * w + 2, W + 2 * w + 2)[w + 1 : w + 1 + H, w + 1 : w + 1 + W].reshape(-1)
+            far = far.view(H + 2 * w + 2, W + 2 * w + 2)[w + 1 : w + 1 + H, w + 1 : w + 1 + W].reshape(-1)
             d, o = dirs[c], centres[c]
             inv = 1.0 / torch.where(d.abs() < 1e-12, torch.full_like(d, 1e-12), d)
             t0, t1 = (lo[f] - o) * inv, (hi[f] - o) * inv
-            tnear = torch.minimum(t0, t1).amax(-1).clamp_min(0)
-            tfar = torch.maximum(t0, t1).amin(-1)
-            live = torch.nonzero(cand & (tnear < tfar)).squeeze(-1)
+            tnear = torch.maximum(torch.minimum(t0, t1).amax(-1).clamp_min(0), near)
+            tfar = torch.minimum(torch.maximum(t0, t1).amin(-1), far)
+            live = torch.nonzero(tnear < tfar).squeeze(-1)
             hit = torch.zeros(H * W, dtype=torch.bool, device=device)
             for r0 in range(0, live.numel(), rays_per_chunk):
                 idx = live[r0 : r0 + rays_per_chunk]
