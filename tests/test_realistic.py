@@ -17,6 +17,8 @@ from torchhand.observe.simulate import SimulationConfig, simulate_voxels
 #: ECM from the true pose on the realistic hand's 4 mm voxels, these 5 wave frames: measured 4.38-4.61 mm per
 #: frame (mean 4.50 mm); the bounds leave room for round-off across platforms, not for a different hand
 BOUND_MEAN_MM, BOUND_MAX_MM = 5.0, 5.5
+#: tracking these 6 wave frames on the 8-camera, 128-pixel hull at 4 mm: measured mean 3.23 mm, worst 4.10 mm
+HULL_BOUND_MEAN_MM, HULL_BOUND_MAX_MM = 4.0, 5.0
 
 
 @pytest.fixture(scope="module")
@@ -148,3 +150,21 @@ def test_simulate_cli_writes_a_readable_file(tmp_path, capsys):
     assert seq.meta["hand_model"] == "realistic"
     assert seq.points is not None and int(seq.mask.sum(1).min()) > 100
     assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_end_to_end_hull_of_the_realistic_hand(model, tmp_path):
+    """simulate_sequence -> file -> carve -> track on an 8-camera hull of the realistic hand."""
+    from torchhand.data import read_sequence, write_sequence
+    from torchhand.estimate import track
+    from torchhand.pipeline import load_for_tracking, simulate_sequence, stack_inputs
+
+    truth = motions.wave(model, 30)[:6]
+    config = SimulationConfig(voxel_size=0.004, voxels="none", cameras=8, resolution=128, hand_model="realistic")
+    write_sequence(tmp_path / "real.h5", simulate_sequence(model, truth, config))
+    item = load_for_tracking(tmp_path / "real.h5", init="pose", voxel_size=0.004)
+    points, mask, start = stack_inputs([item], "pose", model.device, model.dtype)
+    result = track(model, points, mask, **start)
+    err = mean_keypoint_error(result.keypoints[0], read_sequence(tmp_path / "real.h5").keypoints) * 1e3
+    # the cylinders' own 8-camera hull tracks the 30-frame wave to 2.3 mm mean (README)
+    assert float(err.mean()) < HULL_BOUND_MEAN_MM and float(err.max()) < HULL_BOUND_MAX_MM, err
