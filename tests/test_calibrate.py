@@ -107,3 +107,24 @@ def test_calibration_recovers_a_randomly_scaled_hand(scene):
     assert float(err[15:30].max()) < 1e-3
     assert float(err[:15].max()) < 0.6 * float(err0[:15].max())
     assert float(err[:15].mean()) < float(err0[:15].mean())
+
+
+@pytest.mark.slow
+def test_cli_calibrate_writes_a_shape_and_track_uses_it(tmp_path, capsys):
+    """``torchhand calibrate`` on a simulated file of a scaled hand, started from the default hand."""
+    from torchhand.cli import main
+
+    true = _scaled_hand(1)
+    true.save(tmp_path / "true.json")
+    HandShape().save(tmp_path / "default.json")
+    seq, out = tmp_path / "seq.h5", tmp_path / "shape.json"
+    args = ["--motion", "random", "--frames", "5", "--hand", str(tmp_path / "true.json"), "--out", str(seq)]
+    assert main(["simulate", *args]) == 0
+    hand = ["--hand", str(tmp_path / "default.json"), "--override-hand"]
+    assert main(["calibrate", str(seq), "--out", str(out), "--frames", "3", *hand]) == 0
+    shape = HandShape.load(out)
+    err = (shape.to_vector() - true.to_vector())[:30].abs()
+    err0 = (HandShape().to_vector() - true.to_vector())[:30].abs()
+    assert float(err.mean()) < float(err0.mean())
+    assert "wrote" in capsys.readouterr().out
+    assert main(["calibrate", str(seq), "--out", str(out), "--frames", "0", *hand]) == 1

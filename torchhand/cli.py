@@ -290,6 +290,11 @@ def _add_track(p: argparse.ArgumentParser) -> None:
         help="start each frame from the previous pose, not a constant-velocity one",
     )
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
+    p.add_argument(
+        "--calibrate",
+        action="store_true",
+        help="calibrate the hand's shape first (as torchhand calibrate, 10 frames), then track with it",
+    )
 
 
 def _add_hand_choice(p: argparse.ArgumentParser) -> None:
@@ -325,12 +330,16 @@ def _run_track(args: argparse.Namespace) -> int:
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
     t0 = time.perf_counter()
     recover = not args.no_recover
+    extra = {}
+    if getattr(args, "calibrate", False):
+        model, _ = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, args, recover)
+        extra = {"calibrated": 1}
     res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, recover=recover, **start)
     dt = time.perf_counter() - t0
     write_result(
         args.out, res,
         {"method": args.method, **item.hand.attrs(), "init": item.init, "outliers": int(not args.no_outliers),
-         "recover": int(recover), "source": str(args.sequence)},
+         "recover": int(recover), "source": str(args.sequence), **extra},
     )  # fmt: skip
     T = res.pose.shape[1]
     empty = res.empty[0].cpu()
@@ -353,12 +362,73 @@ def _run_track(args: argparse.Namespace) -> int:
     return 0
 
 
+def _calibrated_model(model, shape, points, mask, start, cfg, args, recover: bool, frames: int = 10):
+    """Track the sequence with ``model``, calibrate the hand's shape on ``frames`` of its frames from the tracked
+    poses (:func:`torchhand.estimate.calibrate.calibrate_shape`, starting from ``shape``, None for a URDF hand,
+    which cannot be calibrated); return the calibrated hand's model and shape."""
+    from torchhand.estimate import track
+    from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
+    from torchhand.hand.model import HandModel
+
+    first = track(model, points, mask, config=cfg, velocity=not args.no_velocity, recover=recover, **start)
+    shape, info = calibrate_shape(
+        model, points[0], mask[0], poses=first.pose[0], config=CalibrationConfig(frames=frames, ecm=cfg), shape=shape
+    )
+    print(
+        f"calibrated the hand's shape on frames {info.frames.tolist()} (hand length {shape.hand_length * 1e3:.1f} mm)"
+    )
+    return HandModel.from_shape(shape, side=model.side, dtype=model.dtype).to(model.device), shape
+
+
 def _print_frame_flags(empty: int, sparse: int, frames: int) -> None:
     """The lines of ``track`` and ``eval`` about frames without (or with too few) voxels, when there are any."""
     if empty:
         print(f"{empty} of {frames} frames had no voxels (left out of the keypoint error)")
     if sparse:
         print(f"{sparse} of {frames} frames had far fewer voxels than the hand predicts (sparse, not fitted)")
+
+
+# ---------------------------------------------------------------------------------------------- calibrate
+def _add_calibrate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", metavar="SEQ.h5")
+    p.add_argument("--out", required=True, metavar="SHAPE.json", help="the calibrated HandShape (HandShape.save)")
+    p.add_argument(
+        "--init",
+        choices=["pose", "keypoints", "auto"],
+        default=None,
+        help="frame 0 of the tracking that gives the starting poses, as for track; default: by what the file holds",
+    )
+    p.add_argument("--frames", type=int, default=10, help="how many frames to calibrate on (picked by flexion)")
+    p.add_argument("--method", choices=["exact", "paper"], default="exact")
+    _add_hand_choice(p)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    import time
+
+    from torchhand.estimate import ECMConfig
+    from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
+
+    device = check_device(args.device)
+    _check_voxel_size(args.voxel_size)
+    if args.frames < 1:
+        raise TorchhandError(f"--frames: expected a number >= 1, got {args.frames}")
+    check_output(args.out, [args.sequence, args.hand], what="--out")
+    asked = HandSpec.load(args.hand, side=args.side or "right") if args.hand else None
+    item = load_for_tracking(
+        args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
+    )
+    model = item.hand.model().to(device)
+    points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
+    t0 = time.perf_counter()
+    cfg = ECMConfig(method=args.method)
+    track_args = argparse.Namespace(no_velocity=False)
+    _, shape = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, track_args, True, args.frames)
+    shape.save(args.out)
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
+    return 0
 
 
 # ---------------------------------------------------------------------------------------------- eval
@@ -582,6 +652,12 @@ COMMANDS = [
     ("simulate", "simulate a sequence: motion, cameras, silhouettes, voxels -> SEQ.h5", _add_simulate, _run_simulate),
     ("carve", "add visual-hull voxels carved from a sequence's silhouettes", _add_carve, _run_carve),
     ("track", "track a sequence file with ECM -> RESULT.h5", _add_track, _run_track),
+    (
+        "calibrate",
+        "estimate the hand's shape from a sequence file's voxels -> SHAPE.json",
+        _add_calibrate,
+        _run_calibrate,
+    ),
     (
         "bench",
         "benchmark suites: model, observe, ecm, accuracy, baseline, startup, prior (tables and JSON)",

@@ -4,18 +4,16 @@
 
 1. **Poses**: :func:`torchhand.estimate.ecm.ecm` on the K frames with the current hand (a learnable-shape
    :class:`~torchhand.hand.model.HandModel`), each frame from its previous pose.
-2. **Shape**: one E-step with the poses fixed (responsibilities of the 16 segment Gaussians and the box outlier
-   component), then damped Newton (Levenberg-Marquardt) steps on the shape vector ``s (52,)``
-   (:meth:`~torchhand.hand.shape.HandShape.vector_names`) minimising the expected complete-data negative
-   log-likelihood of the K frames (EM's Q function, from the segments' sufficient statistics)
-
-   ``Q(s) = sum_{b,k} 0.5 N_bk logdet S_bk(s) + 0.5 tr(S_bk(s)^-1 (C_bk + N_bk (m_bk - mu_bk(s))(...)^T))``
-
-   plus the anthropometric prior ``0.5 w (s - s0)^T L (s - s0)``. ``mu_bk(s)``, ``S_bk(s)``: segment ``k``'s mean
-   and covariance at frame ``b``'s pose (the moments of its uniformly filled cylinders, plus the ECM's extra
-   variance); ``N``, ``m``, ``C``: count, weighted mean and scatter of its voxels. The gradient and the exact
-   Hessian (52 x 52) come from autograd through the model's differentiable geometry. A step is kept only when it
-   lowers ``Q``, so each round does not lower the likelihood of the Q-function's bound.
+2. **Shape and poses together**: with the mixing weights of that ECM fixed, L-BFGS (strong-Wolfe line search,
+   ``CalibrationConfig.shape_iters`` iterations) on the shape entries being estimated (``CalibrationConfig.free``)
+   and the K poses at once, minimising the observed-data negative log-likelihood of the mixture (the 16 segment
+   Gaussians plus the box outlier component, :func:`~torchhand.estimate.mixture.e_step_kn`) over the K frames
+   plus the anthropometric prior ``0.5 w (s - s0)^T L (s - s0)``. The segments' means and covariances (the
+   moments of their uniformly filled cylinders, plus the ECM's extra variance) are differentiable in the shape
+   vector through a learnable-shape :class:`~torchhand.hand.model.HandModel`. The shape is parametrised in
+   millimetres, the poses in millimetres and 10 mrad, so that L-BFGS sees like scales; sizes stay at least
+   ``min_size``. (A shape-only Newton step on EM's Q function converged far more slowly: a length moves the
+   boundary between neighbouring segments, which EM follows only slowly.)
 
 The prior ``N(s0, L^-1)`` is the mean and covariance of :func:`~torchhand.hand.anthropometry.sample_shape_vectors`
 draws (published adult hand lengths, breadths, bone proportions and finger breadths), each entry's standard
