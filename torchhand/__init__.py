@@ -39,6 +39,9 @@ _LAZY = {
     "InitInfo": "torchhand.estimate.initialize",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
+    "calibrate_shape": "torchhand.estimate.calibrate",
+    "CalibrationConfig": "torchhand.estimate.calibrate",
+    "CalibrationInfo": "torchhand.estimate.calibrate",
     "nn": "torchhand.nn",
     "SolverInfo": "torchhand.solver",
     "gauss_newton": "torchhand.solver",
@@ -46,6 +49,7 @@ _LAZY = {
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
+    from torchhand.estimate.calibrate import CalibrationConfig, CalibrationInfo, calibrate_shape
     from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
     from torchhand.estimate.initialize import InitConfig, InitInfo, initialize
     from torchhand.estimate.tracker import TrackResult, track
@@ -65,6 +69,9 @@ __all__ = [
     "initialize",
     "InitConfig",
     "InitInfo",
+    "calibrate_shape",
+    "CalibrationConfig",
+    "CalibrationInfo",
     "HandShape",
     "PARAM_NAMES",
     "JOINT_NAMES",

@@ -19,10 +19,14 @@ _LAZY = {
     "InitInfo": "torchhand.estimate.initialize",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
+    "calibrate_shape": "torchhand.estimate.calibrate",
+    "CalibrationConfig": "torchhand.estimate.calibrate",
+    "CalibrationInfo": "torchhand.estimate.calibrate",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
+    from torchhand.estimate.calibrate import CalibrationConfig, CalibrationInfo, calibrate_shape
     from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo
     from torchhand.estimate.initialize import InitConfig, InitInfo
     from torchhand.estimate.tracker import TrackResult, track
