@@ -114,7 +114,7 @@ def test_silhouettes_hold_the_voxels(model, wave):
         for c in range(3):
             assert grown[t, c, v[c], u[c]].all()
     # and the silhouettes hold no more than the surface's projection: pixels on are near a projected voxel
-    dense, dmask, _ = R.realistic_voxels(model, poses[:1], 0.0015)
+    dense, dmask, _ = R.realistic_voxels(model, poses[:1], 0.002)
     uv, _ = cams.project(dense[0, dmask[0]])
     proj = torch.zeros(3, 64, 64, dtype=torch.bool)
     for c in range(3):
