@@ -16,6 +16,7 @@ import torchhand.bench
 from torchhand.bench import runner
 from torchhand.bench.accuracy import AccuracyBenchConfig
 from torchhand.bench.baseline import ChamferFit
+from torchhand.bench.calibrate import CalibrateBenchConfig
 from torchhand.bench.ecm import EcmBenchConfig
 from torchhand.bench.init import InitBenchConfig
 from torchhand.bench.labels import LabelsBenchConfig
@@ -102,10 +103,20 @@ def tiny_run(tmp_path_factory):
                                 random_motions=0, corrupt=(1, 1), side_frames=1, basin_frames=1,
                                 basin_angles=(0.0, 180.0), **common),
         "refiner": RefinerBenchConfig(batch=2, step_batch=2, mode_batch=1, rounds=1, compile_step=False, **common),
+        "calibrate": CalibrateBenchConfig(hands=1, motion_frames=4, frames=2, voxel_size=0.005, rounds=1,
+                                          shape_iters=3, **common),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
     return _strict_json(path), out
+
+
+def test_calibrate_suite(tiny_run):
+    c = tiny_run[0]["suites"]["calibrate"]
+    (row,) = c["rows"]
+    assert row["frames"] == 2 and row["track_ratio"] == pytest.approx(row["track_calibrated_mm"] / row["track_true_mm"])
+    assert all(math.isfinite(row[k]) and row[k] >= 0 for k in ("length_max_mm", "radius_max_mm", "track_true_mm"))
+    assert set(c["targets"]) == {"length_max_mm<2", "radius_max_mm<1", "track_ratio<1.2"}
 
 
 def test_default_run_keeps_carving_tracking_and_baseline(default_run):

@@ -623,7 +623,7 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
         "--suite",
         metavar="NAMES",
         help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, labels, init, "
-        "refiner, or 'all' (default: carving, tracking and the Adam baseline)",
+        "refiner, calibrate, or 'all' (default: carving, tracking and the Adam baseline)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")

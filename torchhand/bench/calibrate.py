@@ -1,0 +1,121 @@
+"""Suite ``calibrate``: hand-shape calibration (:func:`torchhand.estimate.calibrate.calibrate_shape`) on scaled hands.
+
+Workload (issue 13): ``hands`` hands, each the default hand with every segment length and radius scaled by its own
+factor, uniform in ``[1 - spread, 1 + spread]`` (CPU generator seeded with ``seed + i``); a random motion of
+``motion_frames`` frames (:func:`~torchhand.hand.motions.random_motion`) as filled-solid voxels
+(:func:`~torchhand.observe.simulate.simulate_voxels`, ``voxel_size``); calibration from the default hand on
+``frames`` of them with the true poses given. Per hand: the lengths' and radii's mean and worst absolute errors
+(mm) after calibration and of the default hand, and the mean keypoint error of tracking all frames (frame 0 from
+its true pose) with the true, the calibrated and the default hand, with the ratio calibrated / true.
+
+Targets (issue 13, reported, not asserted): lengths within 2 mm, radii within 1 mm (worst over the hand's 15
+each), tracking with the calibrated hand within 1.2x of tracking with the true hand.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+
+from torchhand.bench.suite import Suite, SuiteConfig, check_positive
+from torchhand.bench.timing import check_device, print_table, print_targets
+from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
+from torchhand.estimate.tracker import track
+from torchhand.hand.model import HandModel
+from torchhand.hand.motions import random_motion
+from torchhand.hand.shape import HandShape
+from torchhand.observe.simulate import SimulationConfig, simulate_voxels
+
+__all__ = ["CalibrateBenchConfig", "run", "show", "scaled_hand", "SUITE"]
+
+TARGET_LENGTH_MM = 2.0
+TARGET_RADIUS_MM = 1.0
+TARGET_TRACKING_RATIO = 1.2
+
+
+@dataclass
+class CalibrateBenchConfig(SuiteConfig):
+    """Settings of the ``calibrate`` suite: ``hands`` scaled hands (seeds ``seed + i``), scale ``spread``,
+    ``motion_frames`` frames each at ``voxel_size``, calibration on ``frames`` of them with ``rounds`` and
+    ``shape_iters`` (:class:`~torchhand.estimate.calibrate.CalibrationConfig`)."""
+
+    hands: int = 3
+    seed: int = 1
+    spread: float = 0.15
+    motion_frames: int = 40
+    frames: int = 10
+    voxel_size: float = 0.003
+    rounds: int = 2
+    shape_iters: int = 100
+    QUICK: ClassVar[dict] = {"hands": 1, "motion_frames": 20}
+
+    def __post_init__(self) -> None:
+        check_positive(self, ints=("hands", "motion_frames", "frames", "rounds", "shape_iters"),
+                       floats=("voxel_size",))  # fmt: skip
+
+
+def scaled_hand(seed: int, spread: float = 0.15) -> HandShape:
+    """The default hand with each segment length and radius scaled by its own factor in ``[1 - spread, 1 +
+    spread]`` (a seeded CPU generator)."""
+    g = torch.Generator().manual_seed(seed)
+    v = HandShape().to_vector()
+    v[:30] = v[:30] * (1 - spread + 2 * spread * torch.rand(30, generator=g, dtype=torch.float64))
+    return HandShape.from_vector(v, name=f"scaled_{seed}")
+
+
+def _track_error(shape: HandShape, points, mask, poses, truth_kp, dev) -> float:
+    model = HandModel.from_shape(shape).to(dev)
+    res = track(model, points[None], mask[None], init_pose=poses[:1])
+    return float((res.keypoints[0] - truth_kp).norm(dim=-1).mean()) * 1e3
+
+
+def run(config: CalibrateBenchConfig) -> dict:
+    """One row per hand: calibration errors, tracking errors, time; the targets over all hands."""
+    dev = check_device(config.device)
+    rows = []
+    for i in range(config.hands):
+        true = scaled_hand(config.seed + i, config.spread)
+        mt = HandModel.from_shape(true).to(dev)
+        poses = random_motion(mt, config.motion_frames, seed=config.seed + i).to(dev)
+        points, mask, _ = simulate_voxels(mt, poses, SimulationConfig(voxel_size=config.voxel_size))
+        cfg = CalibrationConfig(frames=config.frames, rounds=config.rounds, shape_iters=config.shape_iters)
+        t0 = time.perf_counter()
+        shape, info = calibrate_shape(HandModel().to(dev), points, mask, poses=poses, config=cfg)
+        seconds = time.perf_counter() - t0
+        ref = true.to_vector()
+        err = (shape.to_vector() - ref).abs() * 1e3
+        err0 = (HandShape().to_vector() - ref).abs() * 1e3
+        with torch.no_grad():
+            truth_kp = mt.keypoints(poses)
+        e_true = _track_error(true, points, mask, poses, truth_kp, dev)
+        e_cal = _track_error(shape, points, mask, poses, truth_kp, dev)
+        e_def = _track_error(HandShape(), points, mask, poses, truth_kp, dev)
+        rows.append({
+            "hand": true.name, "frames": len(info.frames), "calibrate_s": seconds,
+            "length_mean_mm": err[:15].mean().item(), "length_max_mm": err[:15].max().item(),
+            "radius_mean_mm": err[15:30].mean().item(), "radius_max_mm": err[15:30].max().item(),
+            "default_length_max_mm": err0[:15].max().item(), "default_radius_max_mm": err0[15:30].max().item(),
+            "track_true_mm": e_true, "track_calibrated_mm": e_cal, "track_default_mm": e_def,
+            "track_ratio": e_cal / e_true,
+        })  # fmt: skip
+    targets = {
+        f"length_max_mm<{TARGET_LENGTH_MM:g}": all(r["length_max_mm"] < TARGET_LENGTH_MM for r in rows),
+        f"radius_max_mm<{TARGET_RADIUS_MM:g}": all(r["radius_max_mm"] < TARGET_RADIUS_MM for r in rows),
+        f"track_ratio<{TARGET_TRACKING_RATIO:g}": all(r["track_ratio"] < TARGET_TRACKING_RATIO for r in rows),
+    }
+    return {"rows": rows, "targets": targets}
+
+
+def show(result: dict) -> None:
+    cols = ["hand", "frames", "calibrate_s", "length_mean_mm", "length_max_mm", "default_length_max_mm",
+            "radius_mean_mm", "radius_max_mm", "default_radius_max_mm", "track_true_mm", "track_calibrated_mm",
+            "track_default_mm", "track_ratio"]  # fmt: skip
+    print_table(result["rows"], cols, title="\nshape calibration of scaled hands (true poses given)")
+    print_targets(result["targets"], "targets (issue 13)")
+
+
+SUITE = Suite("calibrate", "hand-shape calibration of randomly scaled hands: shape errors, tracking with it",
+              CalibrateBenchConfig, run, show)  # fmt: skip
