@@ -128,3 +128,14 @@ def test_cli_calibrate_writes_a_shape_and_track_uses_it(tmp_path, capsys):
     assert float(err.mean()) < float(err0.mean())
     assert "wrote" in capsys.readouterr().out
     assert main(["calibrate", str(seq), "--out", str(out), "--frames", "0", *hand]) == 1
+
+
+def test_without_poses_each_chosen_frame_is_initialised():
+    model = HandModel()
+    poses = random_motion(model, 3, seed=1)
+    points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.005))
+    config = CalibrationConfig(rounds=1, shape_iters=2)
+    shape, info = calibrate_shape(model, points, mask, frames=torch.tensor([0, 2]), config=config)
+    assert info.frames.tolist() == [0, 2] and bool(torch.isfinite(info.vector).all())
+    err = (model.keypoints(info.poses) - model.keypoints(poses[[0, 2]])).norm(dim=-1).mean()
+    assert float(err) < 0.01  # found without a start, on the hand that made the voxels
