@@ -71,7 +71,6 @@ class CalibrationConfig:
         prior_floor: the prior's standard deviation of every metric entry is at least this (metres).
         angle_floor: ... and of the thumb's orientation angles (radians).
         prior_samples: hands drawn to estimate the prior's mean and covariance (a fixed seed).
-        damping: the starting Levenberg-Marquardt damping (relative to the Hessian's diagonal).
         min_size: lengths and radii are kept at least this (metres).
         free: which shape entries are estimated: ``"sizes"`` (the 15 lengths, 15 radii and the palm radius; the
             knuckle positions, wrist and thumb orientation stay the starting hand's) or ``"all"`` (all 52; on
@@ -88,7 +87,6 @@ class CalibrationConfig:
     prior_floor: float = 1e-3
     angle_floor: float = 0.1
     prior_samples: int = 4096
-    damping: float = 1e-3
     min_size: float = 1e-3
     free: str = "sizes"
     ecm: ECMConfig = field(default_factory=ECMConfig)
@@ -100,7 +98,7 @@ class CalibrationConfig:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"CalibrationConfig.{name}: expected an int >= 1, got {v!r}")
-        for name in ("tol", "prior_weight", "damping", "min_size"):
+        for name in ("tol", "prior_weight", "min_size"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"CalibrationConfig.{name}: expected a finite number >= 0, got {v!r}")
