@@ -295,7 +295,8 @@ def test_gradcheck_and_gradgradcheck_over_the_pose(model64):
     assert torch.autograd.gradgradcheck(model64.gaussians, (p,), fast_mode=True)
     # pytorch-kinematics' analytic backward gave wrong second derivatives: the native chain is exact
     pk_model = HandModel(dtype=torch.float64, backend="pk")
-    assert not torch.autograd.gradgradcheck(pk_model.keypoints, (p,), fast_mode=True, raise_exception=False)
+    # (full mode: fast mode draws random directions, and some of them miss the error)
+    assert not torch.autograd.gradgradcheck(pk_model.keypoints, (p,), raise_exception=False)
 
 
 @pytest.mark.slow
