@@ -12,7 +12,7 @@ from torchhand.observe import voxels
 from torchhand.observe.grid import Grid
 from torchhand.observe.octree import carve_lattice
 from torchhand.observe.rigs import place_in_view, random_rig
-from torchhand.observe.samples import silhouette_noise
+from torchhand.observe.samples import per_sample_silhouette_noise
 from torchhand.observe.sfs import carve, occupancy_to_points
 from torchhand.observe.simulate import render_sequence, simulate_voxels
 
@@ -46,7 +46,7 @@ def test_coarse_to_fine_equals_the_exhaustive_test(scene, levels):
     assert torch.equal(got, ref) and torch.equal(mask, ref_mask) and torch.equal(on_box, ref_box)
     assert (mask.sum(1) > 50).all() and (on_box == 0).all()
     # per-frame camera counts: one frame with a blank camera carved from the others
-    noisy = silhouette_noise(scene["sil"], missing_camera=torch.tensor([-1, 2, -1]))
+    noisy = per_sample_silhouette_noise(scene["sil"], missing_camera=torch.tensor([-1, 2, -1]))
     need = torch.tensor([5, 4, 5])
     a = carve_lattice(noisy, *args[1:], min_cameras=need, dilate=1, levels=0)
     b = carve_lattice(noisy, *args[1:], min_cameras=need, dilate=1, levels=levels)
@@ -95,20 +95,24 @@ def test_bad_input(scene):
     with pytest.raises(ObservationError, match="no lattice point"):
         carve_lattice(sil, K, T, VS, hi, lo)
     with pytest.raises(TorchhandError, match="missing_camera"):
-        silhouette_noise(sil, missing_camera=torch.tensor([0, 5, 0]))
+        per_sample_silhouette_noise(sil, missing_camera=torch.tensor([0, 5, 0]))
+    with pytest.raises(TorchhandError, match="fraction"):
+        per_sample_silhouette_noise(sil, flip=torch.tensor([0.0, 2.0, 0.0]))
+    with pytest.raises(ShapeError):
+        per_sample_silhouette_noise(sil, flip=torch.tensor([0.0, 0.1]))
 
 
-def test_silhouette_noise_per_sample(scene):
+def test_per_sample_silhouette_noise(scene):
     sil = scene["sil"]
     g = torch.Generator().manual_seed(0)
-    out = silhouette_noise(sil, erode=torch.tensor([0, 1, 0]), dilate=torch.tensor([2, 0, 0]), generator=g)
+    out = per_sample_silhouette_noise(sil, erode=torch.tensor([0, 1, 0]), dilate=torch.tensor([2, 0, 0]), generator=g)
     on = sil.flatten(1).sum(1)
     got = out.flatten(1).sum(1)
     assert got[0] > on[0] and got[1] < on[1] and got[2] == on[2]
-    flipped = silhouette_noise(sil, flip=torch.tensor([0.0, 0.01, 0.1]), generator=g)
+    flipped = per_sample_silhouette_noise(sil, flip=torch.tensor([0.0, 0.01, 0.1]), generator=g)
     frac = (flipped ^ sil).flatten(1).float().mean(1)
     assert frac[0] == 0 and 0.005 < frac[1] < 0.015 and 0.09 < frac[2] < 0.11
-    blank = silhouette_noise(sil, missing_camera=torch.tensor([-1, 0, 4]))
+    blank = per_sample_silhouette_noise(sil, missing_camera=torch.tensor([-1, 0, 4]))
     assert torch.equal(blank[0], sil[0]) and not blank[1, 0].any() and not blank[2, 4].any()
     assert torch.equal(blank[1, 1:], sil[1, 1:])
 

@@ -107,32 +107,9 @@ class GenerateConfig:
     def __post_init__(self):
         if self.poses not in ("prior", "uniform"):
             raise TorchhandError(f"poses: expected 'prior' or 'uniform', got {self.poses!r}")
-        for name, hi in (("jitter", 0.01), ("outliers", 1.0)):
-            v = getattr(self, name)
-            try:
-                lo_v, hi_v = (float(x) for x in v)
-            except (TypeError, ValueError):
-                raise TorchhandError(f"{name}: expected a range [lo, hi], got {v!r}") from None
-            if not 0 <= lo_v <= hi_v <= hi:
-                raise TorchhandError(f"{name}: expected 0 <= lo <= hi <= {hi}, got {v!r}")
-            setattr(self, name, (lo_v, hi_v))
-        for name in ("erode", "dilate"):
-            v = getattr(self, name)
-            try:
-                lo_v, hi_v = (int(x) for x in v)
-                whole = all(float(x) == int(x) for x in v)
-            except (TypeError, ValueError):
-                raise TorchhandError(f"{name}: expected a range [lo, hi] of whole pixels, got {v!r}") from None
-            if not whole or not 0 <= lo_v <= hi_v <= 8:
-                raise TorchhandError(f"{name}: expected whole pixels 0 <= lo <= hi <= 8, got {v!r}")
-            setattr(self, name, (lo_v, hi_v))
-        try:
-            lo_f, hi_f = (float(x) for x in self.flip)
-        except (TypeError, ValueError):
-            raise TorchhandError(f"flip: expected a range [lo, hi], got {self.flip!r}") from None
-        if not 0 <= lo_f <= hi_f <= 0.5:
-            raise TorchhandError(f"flip: expected 0 <= lo <= hi <= 0.5, got {self.flip!r}")
-        self.flip = (lo_f, hi_f)
+        for name, hi, whole in (("jitter", 0.01, False), ("outliers", 1.0, False), ("erode", 8, True),
+                                ("dilate", 8, True), ("flip", 0.5, False)):  # fmt: skip
+            setattr(self, name, _noise_range(name, getattr(self, name), hi, whole))
         for name in ("wrist", "missing_camera"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not 0 <= v <= 1:
@@ -179,6 +156,18 @@ class GenerateConfig:
     @property
     def num_shards(self) -> int:
         return math.ceil(self.samples / self.shard_size)
+
+
+def _noise_range(name: str, v, hi: float, whole: bool) -> tuple:
+    """A per-sample noise range ``[lo, hi]`` checked to lie in ``[0, hi]`` (whole numbers for pixel counts)."""
+    unit = " of whole pixels" if whole else ""
+    try:
+        lo_v, hi_v = (float(x) for x in v)
+    except (TypeError, ValueError):
+        raise TorchhandError(f"{name}: expected a range [lo, hi]{unit}, got {v!r}") from None
+    if (whole and not (lo_v.is_integer() and hi_v.is_integer())) or not 0 <= lo_v <= hi_v <= hi:
+        raise TorchhandError(f"{name}: expected {'whole pixels ' if whole else ''}0 <= lo <= hi <= {hi}, got {v!r}")
+    return (int(lo_v), int(hi_v)) if whole else (lo_v, hi_v)
 
 
 def config_hash(config: GenerateConfig) -> str:

@@ -239,18 +239,26 @@ def _check_sil(sil: torch.Tensor, name: str = "sil") -> None:
         raise ShapeError(f"{name}: expected shape (..., H, W), got {tuple(sil.shape)}")
 
 
-def flip_pixels(sil: torch.Tensor, fraction: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    """Flip each pixel of bool silhouettes ``(..., H, W)`` independently with probability ``fraction``.
+def flip_pixels(
+    sil: torch.Tensor, fraction: float | torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """Flip each pixel of bool silhouettes ``(..., H, W)`` independently with probability ``fraction``: one
+    number, or one per entry of the first dim ``(B,)`` (per-sample noise of silhouettes ``(B, ..., H, W)``).
 
     ``generator`` (on ``sil``'s device) seeds the noise. Returns a new bool tensor.
     """
     _check_sil(sil)
     if sil.dtype != torch.bool:
         raise DTypeError(f"sil: expected a bool tensor, got {sil.dtype}")
-    if not 0.0 <= fraction <= 1.0:
+    noise = torch.rand(sil.shape, generator=generator, device=sil.device)
+    if isinstance(fraction, torch.Tensor):
+        check_shape(fraction, (sil.shape[0],), "fraction")
+        if fraction.numel() and not bool(((fraction >= 0) & (fraction <= 1)).all()):
+            raise TorchhandError(f"fraction: expected values in [0, 1], got {fraction.tolist()}")
+        fraction = fraction.to(sil.device, noise.dtype).view(-1, *[1] * (sil.dim() - 1))
+    elif not 0.0 <= fraction <= 1.0:
         raise TorchhandError(f"fraction: expected in [0, 1], got {fraction!r}")
-    noise = torch.rand(sil.shape, generator=generator, device=sil.device) < fraction
-    return sil ^ noise
+    return sil ^ (noise < fraction)
 
 
 def drop_camera(sil: torch.Tensor, index: int | Sequence[int]) -> torch.Tensor:

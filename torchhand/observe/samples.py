@@ -13,7 +13,7 @@ import torch
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS
-from torchhand.observe import morphology, voxels
+from torchhand.observe import morphology, render, voxels
 from torchhand.observe.cameras import Cameras
 from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels
 
@@ -25,7 +25,7 @@ __all__ = [
     "occupancy_grid",
     "project_keypoints",
     "per_sample_noise",
-    "silhouette_noise",
+    "per_sample_silhouette_noise",
     "voxel_samples",
     "multiview_samples",
 ]
@@ -160,7 +160,7 @@ def voxel_samples(
     }
 
 
-def silhouette_noise(
+def per_sample_silhouette_noise(
     sil: torch.Tensor,
     erode: torch.Tensor | None = None,
     dilate: torch.Tensor | None = None,
@@ -189,8 +189,7 @@ def silhouette_noise(
             out[rows] = op(sil[rows], int(r))
         sil = out
     if flip is not None:
-        noise = torch.rand(sil.shape, generator=generator, device=sil.device)
-        sil = sil ^ (noise < flip.to(sil.device, noise.dtype)[:, None, None, None])
+        sil = render.flip_pixels(sil, flip, generator)
     if missing_camera is not None:
         if bool(((missing_camera < -1) | (missing_camera >= C)).any()):
             raise TorchhandError(f"missing_camera: expected -1 or a camera in [0, {C}), got {missing_camera.tolist()}")
@@ -217,7 +216,7 @@ def multiview_samples(
 
     Everything of :func:`voxel_samples` (``noise``: its per-sample noise arguments, on the voxels only), plus
     ``K (B, C, 3, 3)``, ``T_cam_world (B, C, 4, 4)``, ``silhouettes (B, C, H, W)`` (with the per-sample noise of
-    :func:`silhouette_noise`: ``erode``, ``dilate``, ``flip``, ``missing_camera``, seeded by ``noise``'s
+    :func:`per_sample_silhouette_noise`: ``erode``, ``dilate``, ``flip``, ``missing_camera``, seeded by ``noise``'s
     ``generator``), ``keypoints_2d (B, C, 21, 2)`` with ``in_image (B, C, 21)``, and the visual hull carved from
     the silhouettes (1-pixel dilation; all cameras, all but one for a sample with a missing camera) on the
     voxels' lattice (:func:`torchhand.observe.octree.carve_lattice`, in the voxels' box widened by
@@ -231,7 +230,7 @@ def multiview_samples(
     out = voxel_samples(model, poses, voxel_size, grid_size, config, **noise)
     cams = cameras.to(device=poses.device, dtype=poses.dtype)
     sil = render_sequence(model, poses, cams, config)
-    sil = silhouette_noise(sil, erode, dilate, flip, missing_camera, noise.get("generator"))
+    sil = per_sample_silhouette_noise(sil, erode, dilate, flip, missing_camera, noise.get("generator"))
     B, C = poses.shape[0], cams.num_cameras
     K = cams.K.expand(B, -1, -1, -1)
     T = cams.T_cam_world.expand(B, -1, -1, -1)
