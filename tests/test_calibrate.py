@@ -10,6 +10,8 @@ from torchhand.estimate.calibrate import (
     CalibrationConfig,
     CalibrationError,
     calibrate_shape,
+    cylinder_sdf,
+    occupancy_cells,
     select_frames,
     shape_prior,
 )
@@ -71,8 +73,10 @@ def test_bad_inputs_raise_typed_errors(scene):
         calibrate_shape(model, points, torch.zeros_like(mask), poses=poses)
     with pytest.raises(CalibrationError, match="indices"):
         calibrate_shape(model, points, mask, poses=poses, frames=torch.tensor([0, 99]))
-    with pytest.raises(ValueError):
-        CalibrationConfig(frames=0)
+    for bad in ({"frames": 0}, {"data_term": "icp"}, {"occupancy_iters": 0}, {"occupancy_softness": 0.0},
+                {"occupancy_band": 0}, {"occupancy_cylinders": 1.5}, {"voxel_size": -0.003}):  # fmt: skip
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            CalibrationConfig(**bad)
     urdf_model = HandModel(urdf=HandShape().to_urdf())
     with pytest.raises(ModelError, match="shape="):
         calibrate_shape(urdf_model, points, mask, poses=poses)
@@ -83,14 +87,45 @@ def test_calibration_moves_a_scaled_hand_towards_the_truth():
     model = HandModel.from_shape(true)
     poses = random_motion(model, 6, seed=4)
     points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003))
-    config = CalibrationConfig(frames=3, rounds=1, shape_iters=25)
+    config = CalibrationConfig(frames=3, data_term="mixture", rounds=1, shape_iters=25)
     shape, info = calibrate_shape(HandModel(), points, mask, poses=poses, config=config)
     assert info.frames.shape == (3,) and info.poses.shape == (3, 27) and info.vector.shape == (52,)
+    assert info.rounds == 1 and len(info.objective) == 1 and info.occupancy == []
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err, err0 = (est - ref)[:30].abs(), (start - ref)[:30].abs()
     assert float(err.mean()) < 0.85 * float(err0.mean())  # 1.18 mm from 1.49 mm at this small budget
     # positions are not estimated with free="sizes"
     torch.testing.assert_close(est[30:51], start[30:51], rtol=0, atol=1e-7)  # float32 rounding only
+
+
+def test_occupancy_calibration_meets_the_issue_targets_on_three_frames():
+    """The default data term: from the true poses of 3 frames, every length within 2 mm and radius within 1 mm
+    (measured 0.56 / 0.31 mm worst, from 5.9 / 1.4 mm; the mixture above ends 5.6 / 1.0 mm worst)."""
+    true = _scaled_hand(2)
+    model = HandModel.from_shape(true)
+    poses = random_motion(model, 6, seed=4)
+    points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003))
+    config = CalibrationConfig(frames=3, occupancy_iters=25)
+    shape, info = calibrate_shape(HandModel(), points, mask, poses=poses, config=config)
+    assert info.rounds == 0 and info.objective == [] and len(info.occupancy) == 2
+    assert info.occupancy[1] < 0.8 * info.occupancy[0]  # 0.119 from 0.176
+    est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
+    err = (est - ref).abs()
+    assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
+    torch.testing.assert_close(est[30:51], start[30:51], rtol=0, atol=1e-7)
+    # the final poses fit the voxels with the calibrated hand: keypoints near the true ones
+    kp_err = (HandModel.from_shape(shape).keypoints(info.poses) - model.keypoints(poses[info.frames])).norm(dim=-1)
+    assert float(kp_err.mean()) < 1.5e-3
+
+
+def test_both_data_terms_run_the_mixture_then_the_occupancy():
+    model = HandModel()
+    poses = random_motion(model, 2, seed=1)
+    points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.005))
+    config = CalibrationConfig(data_term="both", rounds=1, shape_iters=2, occupancy_iters=3, voxel_size=0.005)
+    _, info = calibrate_shape(model, points, mask, poses=poses, config=config)
+    assert info.rounds == 1 and len(info.objective) == 1 and len(info.occupancy) == 2
+    assert info.occupancy[1] <= info.occupancy[0]
 
 
 @pytest.mark.slow
@@ -101,12 +136,11 @@ def test_calibration_recovers_a_randomly_scaled_hand(scene):
     assert info.frames.shape == (10,)
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err, err0 = (est - ref).abs(), (start - ref).abs()
-    # radii: the issue's 1 mm target is met (about 0.8 mm worst). Lengths: the 2 mm target is not met for every
-    # length (about 1.5 mm mean, 3.4 mm worst from 1.8 / 6.2 mm at the start): the mixture's likelihood of
-    # filled cylinders is highest about there (the fit started from the true hand ends at a lower likelihood)
-    assert float(err[15:30].max()) < 1e-3
-    assert float(err[:15].max()) < 0.6 * float(err0[:15].max())
-    assert float(err[:15].mean()) < float(err0[:15].mean())
+    # the issue's targets: lengths within 2 mm, radii within 1 mm (measured 0.43 / 0.33 mm worst, 0.22 / 0.18 mm
+    # mean, from 6.2 / 1.5 mm worst at the start; the mixture data term ended 3.4 mm worst in the lengths)
+    assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
+    assert float(err[:15].mean()) < 0.2 * float(err0[:15].mean())
+    assert info.occupancy[1] < info.occupancy[0]
 
 
 @pytest.mark.slow
@@ -134,8 +168,59 @@ def test_without_poses_each_chosen_frame_is_initialised():
     model = HandModel()
     poses = random_motion(model, 3, seed=1)
     points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.005))
-    config = CalibrationConfig(rounds=1, shape_iters=2)
+    config = CalibrationConfig(rounds=1, shape_iters=2, occupancy_iters=2)
     shape, info = calibrate_shape(model, points, mask, frames=torch.tensor([0, 2]), config=config)
     assert info.frames.tolist() == [0, 2] and bool(torch.isfinite(info.vector).all())
     err = (model.keypoints(info.poses) - model.keypoints(poses[[0, 2]])).norm(dim=-1).mean()
     assert float(err) < 0.01  # found without a start, on the hand that made the voxels
+
+
+def test_cylinder_sdf_is_the_signed_distance_to_a_flat_capped_cylinder():
+    start, end, radius = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 2.0]), torch.tensor(1.0)
+    x = torch.tensor([[0.0, 0, 1], [0.5, 0, 1], [0, 0, 0.2], [3, 0, 1], [0, 0, 4], [2, 0, 3], [0, 0.5, -1]])
+    expected = torch.tensor([-1.0, -0.5, -0.2, 2.0, 2.0, 2**0.5, 1.0])
+    torch.testing.assert_close(cylinder_sdf(x, start, end, radius), expected)
+    # any axis direction; broadcast over cylinders
+    R = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64))[0]
+    s2, e2 = torch.tensor([1.0, 2, 3], dtype=torch.float64), torch.tensor([1.0, 2, 5], dtype=torch.float64)
+    rot = cylinder_sdf(x.double()[:, None] @ R.T + s2, torch.stack([s2, s2 + R[:, 2] * 4]), s2 + R @ (e2 - s2),
+                       torch.tensor([1.0, 0.5], dtype=torch.float64))  # fmt: skip
+    torch.testing.assert_close(rot[:, 0], expected.double())
+    # finite gradients on the axis and on a rim edge
+    pts = torch.tensor([[0.0, 0, 1], [1.0, 0, 2]], requires_grad=True)
+    cylinder_sdf(pts, start, end, radius).sum().backward()
+    assert bool(torch.isfinite(pts.grad).all())
+
+
+def test_occupancy_cells_label_a_grid_around_the_voxels():
+    v = 0.003
+    phase = torch.tensor([0.0015, -0.001, 0.0])  # half a cell in x: the circular mean still finds the grid
+    points = torch.zeros(2, 2, 3)
+    points[0, 0] = phase + v * torch.tensor([10.0, 0, -3])
+    points[1] = phase + v * torch.tensor([[0.0, 0, 0], [1, 0, 0]])
+    mask = torch.tensor([[True, False], [True, True]])
+    cells, occupied, valid = occupancy_cells(points, mask, v, band=1)
+    assert valid.sum(1).tolist() == [27, 36] and occupied.sum(1).tolist() == [1, 2]
+    assert not bool((occupied & ~valid).any())
+    for b in range(2):
+        c = cells[b][valid[b]]
+        assert bool(occupied[b, : int(occupied[b].sum())].all())  # occupied cells first
+        k = (c - phase) / v
+        torch.testing.assert_close(k, k.round(), atol=1e-3, rtol=0)  # on the voxels' grid
+        assert len(torch.unique(k.round().long(), dim=0)) == len(c)
+        near = torch.cdist(c, points[b][mask[b]]).amin(1)
+        assert bool((near < v * 3**0.5 * 1.01).all())  # within one cell (Chebyshev) of a voxel
+    with pytest.raises(ValueError):
+        occupancy_cells(points, mask, 0.0)
+    with pytest.raises(ValueError):
+        occupancy_cells(points, mask, v, band=0)
+
+
+def test_occupancy_cells_of_filled_solids_match_the_cylinders(scene):
+    """The true hand's cylinders contain exactly the occupied cells: the occupancy term's optimum is the truth."""
+    true, poses, points, mask = scene
+    model = HandModel.from_shape(true)
+    cells, occupied, valid = occupancy_cells(points[:3], mask[:3], 0.003)
+    start, end, radius, _ = model.cylinders(poses[:3])
+    d = cylinder_sdf(cells[:, :, None], start[:, None], end[:, None], radius).amin(-1)
+    assert bool((d[occupied] < 1e-5).all()) and bool((d[valid & ~occupied] > 0).all())

@@ -22,7 +22,8 @@ import torch
 
 from torchhand.bench.suite import Suite, SuiteConfig, check_positive
 from torchhand.bench.timing import check_device, print_table, print_targets
-from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
+from torchhand.errors import TorchhandError
+from torchhand.estimate.calibrate import DATA_TERMS, CalibrationConfig, calibrate_shape
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import random_motion
@@ -39,8 +40,9 @@ TARGET_TRACKING_RATIO = 1.2
 @dataclass
 class CalibrateBenchConfig(SuiteConfig):
     """Settings of the ``calibrate`` suite: ``hands`` scaled hands (seeds ``seed + i``), scale ``spread``,
-    ``motion_frames`` frames each at ``voxel_size``, calibration on ``frames`` of them with ``rounds`` and
-    ``shape_iters`` (:class:`~torchhand.estimate.calibrate.CalibrationConfig`)."""
+    ``motion_frames`` frames each at ``voxel_size``, calibration on ``frames`` of them fitted to ``data_term``
+    with ``rounds`` and ``shape_iters`` (the mixture rounds) and ``occupancy_iters`` (the occupancy stage)
+    (:class:`~torchhand.estimate.calibrate.CalibrationConfig`)."""
 
     hands: int = 3
     seed: int = 1
@@ -48,13 +50,19 @@ class CalibrateBenchConfig(SuiteConfig):
     motion_frames: int = 40
     frames: int = 10
     voxel_size: float = 0.003
+    data_term: str = "occupancy"
     rounds: int = 2
     shape_iters: int = 100
+    occupancy_iters: int = 100
     QUICK: ClassVar[dict] = {"hands": 1, "motion_frames": 20}
 
     def __post_init__(self) -> None:
-        check_positive(self, ints=("hands", "motion_frames", "frames", "rounds", "shape_iters"),
+        check_positive(self, ints=("hands", "motion_frames", "frames", "rounds", "shape_iters", "occupancy_iters"),
                        floats=("voxel_size",))  # fmt: skip
+        if self.data_term not in DATA_TERMS:
+            raise TorchhandError(
+                f"CalibrateBenchConfig.data_term: expected one of {DATA_TERMS}, got {self.data_term!r}"
+            )
 
 
 def scaled_hand(seed: int, spread: float = 0.15) -> HandShape:
@@ -81,7 +89,8 @@ def run(config: CalibrateBenchConfig) -> dict:
         mt = HandModel.from_shape(true).to(dev)
         poses = random_motion(mt, config.motion_frames, seed=config.seed + i).to(dev)
         points, mask, _ = simulate_voxels(mt, poses, SimulationConfig(voxel_size=config.voxel_size))
-        cfg = CalibrationConfig(frames=config.frames, rounds=config.rounds, shape_iters=config.shape_iters)
+        cfg = CalibrationConfig(frames=config.frames, data_term=config.data_term, rounds=config.rounds,
+                                shape_iters=config.shape_iters, occupancy_iters=config.occupancy_iters)  # fmt: skip
         t0 = time.perf_counter()
         shape, info = calibrate_shape(HandModel().to(dev), points, mask, poses=poses, config=cfg)
         seconds = time.perf_counter() - t0

@@ -1,19 +1,42 @@
 """Hand-shape calibration: the hand's dimensions estimated from voxel frames jointly with their poses.
 
-:func:`calibrate_shape` alternates two steps on K frames of one hand:
+``CalibrationConfig.data_term`` says what the shape is fitted to.
 
-1. **Poses**: :func:`torchhand.estimate.ecm.ecm` on the K frames with the current hand (a learnable-shape
-   :class:`~torchhand.hand.model.HandModel`), each frame from its previous pose.
-2. **Shape and poses together**: with the mixing weights of that ECM fixed, L-BFGS (strong-Wolfe line search,
-   ``CalibrationConfig.shape_iters`` iterations) on the shape entries being estimated (``CalibrationConfig.free``)
-   and the K poses at once, minimising the observed-data negative log-likelihood of the mixture (the 16 segment
-   Gaussians plus the box outlier component, :func:`~torchhand.estimate.mixture.e_step_kn`) over the K frames
-   plus the anthropometric prior ``0.5 w (s - s0)^T L (s - s0)``. The segments' means and covariances (the
-   moments of their uniformly filled cylinders, plus the ECM's extra variance) are differentiable in the shape
-   vector through a learnable-shape :class:`~torchhand.hand.model.HandModel`. The shape is parametrised in
-   millimetres, the poses in millimetres and 10 mrad, so that L-BFGS sees like scales; sizes stay at least
-   ``min_size``. (A shape-only Newton step on EM's Q function converged far more slowly: a length moves the
-   boundary between neighbouring segments, which EM follows only slowly.)
+**Occupancy** (``"occupancy"``, the default): L-BFGS (strong-Wolfe line search, ``occupancy_iters`` iterations) on
+the shape entries being estimated (``CalibrationConfig.free``) and the K poses at once, from the given poses,
+minimising the binary cross-entropy of the voxel grid's cells against the hand's soft occupancy plus the
+anthropometric prior ``0.5 w (s - s0)^T L (s - s0)`` (per cell). Every cell of the grid the voxels lie on within
+``occupancy_band`` cells of an occupied one is labelled occupied or empty (:func:`occupancy_cells`); the model's
+union of solid cylinders (differentiable in the shape vector through a learnable-shape
+:class:`~torchhand.hand.model.HandModel`) predicts a cell occupied with probability
+``sigmoid(-d / occupancy_softness)``, ``d`` the cell centre's signed distance to the union (:func:`cylinder_sdf`,
+the minimum over the cell's ``occupancy_cylinders`` nearest cylinders). For filled solids the true sizes label
+every cell correctly, and the objective peaks within a few tenths of a millimetre of them (measured: 0.1-0.4 mm,
+slightly small, one entry varied at a time at the true poses). Voxels are taken as centres of one regular
+axis-aligned grid (filled solids, carved hulls); a visual hull's phantom volume counts as occupied, as it does
+for the mixture.
+
+**Mixture** (``"mixture"``): up to ``rounds`` alternations of two steps.
+
+1. *Poses*: :func:`torchhand.estimate.ecm.ecm` on the K frames with the current hand, each frame from its
+   previous pose.
+2. *Shape and poses together*: with the mixing weights of that ECM fixed, L-BFGS (``shape_iters`` iterations)
+   on the free shape entries and the K poses, minimising the observed-data negative log-likelihood of the mixture
+   (the 16 segment Gaussians plus the box outlier component, :func:`~torchhand.estimate.mixture.e_step_kn`) over
+   the K frames plus the prior. The segments' means and covariances are the moments of their uniformly filled
+   cylinders (plus the ECM's extra variance). (A shape-only Newton step on EM's Q function converged far more
+   slowly: a length moves the boundary between neighbouring segments, which EM follows only slowly.)
+
+The mixture of Gaussians is not the filled cylinders: its likelihood is highest a millimetre or more away from the
+true lengths, and it trades neighbouring phalanges' lengths off (one longer, the next shorter). On the
+``calibrate`` bench suite (3 hands) it ends 3.8-5.3 mm off in the worst length and tracking with its shape is
+2.0-2.5x worse than with the true one, where the occupancy ends 0.46-0.53 mm off and tracks as well as the true
+hand (0.84-0.86x). ``"both"`` runs the mixture rounds, then the occupancy from their result: the mixture's
+trade-offs are a poor start (one hand ended 3.8 mm off).
+
+In both, the shape is parametrised in millimetres, the poses in millimetres and 10 mrad, so that L-BFGS sees like
+scales; sizes stay at least ``min_size``. After the fit, one pose ECM with the calibrated hand gives the frames'
+final poses (:class:`CalibrationInfo`).
 
 The prior ``N(s0, L^-1)`` is the mean and covariance of :func:`~torchhand.hand.anthropometry.sample_shape_vectors`
 draws (published adult hand lengths, breadths, bone proportions and finger breadths), each entry's standard
@@ -33,7 +56,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError, check_mask, check_tensor
-from torchhand.estimate.ecm import ECMConfig, ECMInfo, check_model_dtype, ecm
+from torchhand.estimate.ecm import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import SHAPE_VECTOR_SIZE, HandShape
@@ -45,11 +68,16 @@ __all__ = [
     "calibrate_shape",
     "select_frames",
     "shape_prior",
+    "occupancy_cells",
+    "cylinder_sdf",
     "CalibrationError",
+    "DATA_TERMS",
 ]
 
 #: the shape entries that are sizes (lengths and radii, and the palm radius): kept at least ``min_size`` metres
 _SIZES = [*range(30), 51]
+#: what :func:`calibrate_shape` fits the shape to (``CalibrationConfig.data_term``)
+DATA_TERMS = ("occupancy", "mixture", "both")
 #: the thumb's orientation (radians; the other entries are metres)
 _ANGLES = [45, 46, 47]
 
@@ -64,8 +92,11 @@ class CalibrationConfig:
 
     Attributes:
         frames: how many frames to use, K (all when the sequence has fewer; ``None``: all of them).
-        rounds: the most pose-shape alternations.
-        shape_iters: L-BFGS iterations of the joint shape-and-pose step per round.
+        data_term: what the shape is fitted to: ``"occupancy"`` (the grid cells' occupancy by the union of solid
+            cylinders, from the given poses; the default), ``"mixture"`` (the pose-ECM / mixture-likelihood rounds)
+            or ``"both"`` (the mixture rounds, then the occupancy stage from their result).
+        rounds: the most pose-shape alternations of the mixture rounds.
+        shape_iters: L-BFGS iterations of the mixture rounds' joint shape-and-pose step per round.
         tol: stop when no shape entry moved by more than this in a round (metres / radians).
         prior_weight: the anthropometric prior's weight (1 = the prior as a Gaussian of one observation).
         prior_floor: the prior's standard deviation of every metric entry is at least this (metres).
@@ -77,9 +108,19 @@ class CalibrationConfig:
             filled solids the positions trade off against the lengths, e.g. the thumb's base against its
             metacarpal inside the palm's voxels, and the fit finds higher likelihoods at wrong shapes).
         ecm: the pose steps' settings (default ``ECMConfig()``).
+        occupancy_iters: L-BFGS iterations of the occupancy stage on the shape and the K poses.
+        occupancy_softness: the occupancy's logistic scale (metres): a cell at signed distance ``d`` from the
+            cylinders is predicted occupied with probability ``sigmoid(-d / occupancy_softness)``.
+        occupancy_band: empty cells within this many cells (Chebyshev distance) of an occupied one are used.
+        occupancy_cylinders: each cell's distance is to its this many nearest cylinders (chosen once, at the
+            start of the stage; the union's distance is their minimum).
+        voxel_size: the grid's spacing for the occupancy stage (metres); ``None``: ``ecm.voxel_size`` when it is a
+            number, else estimated from the voxels (:func:`~torchhand.estimate.ecm.estimate_voxel_size`, the
+            median over the K frames).
     """
 
     frames: int | None = 10
+    data_term: str = "occupancy"
     rounds: int = 2
     shape_iters: int = 100
     tol: float = 5e-5
@@ -90,11 +131,17 @@ class CalibrationConfig:
     min_size: float = 1e-3
     free: str = "sizes"
     ecm: ECMConfig = field(default_factory=ECMConfig)
+    occupancy_iters: int = 100
+    occupancy_softness: float = 1e-3
+    occupancy_band: int = 2
+    occupancy_cylinders: int = 4
+    voxel_size: float | None = None
 
     def __post_init__(self):
         if self.frames is not None and (int(self.frames) != self.frames or self.frames < 1):
             raise ValueError(f"CalibrationConfig.frames: expected an int >= 1 or None, got {self.frames!r}")
-        for name in ("rounds", "shape_iters", "prior_samples"):
+        for name in ("rounds", "shape_iters", "prior_samples", "occupancy_iters", "occupancy_band",
+                     "occupancy_cylinders"):  # fmt: skip
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"CalibrationConfig.{name}: expected an int >= 1, got {v!r}")
@@ -104,10 +151,16 @@ class CalibrationConfig:
                 raise ValueError(f"CalibrationConfig.{name}: expected a finite number >= 0, got {v!r}")
         if self.free not in ("sizes", "all"):
             raise ValueError(f"CalibrationConfig.free: expected 'sizes' or 'all', got {self.free!r}")
-        for name in ("prior_floor", "angle_floor"):
+        for name in ("prior_floor", "angle_floor", "occupancy_softness"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"CalibrationConfig.{name}: expected a positive number, got {v!r}")
+        if self.data_term not in DATA_TERMS:
+            raise ValueError(f"CalibrationConfig.data_term: expected one of {DATA_TERMS}, got {self.data_term!r}")
+        if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ValueError(
+                f"CalibrationConfig.voxel_size: expected a positive number or None, got {self.voxel_size!r}"
+            )
 
 
 @dataclass
@@ -118,9 +171,12 @@ class CalibrationInfo:
         frames: ``(K,)`` long, the indices of the frames used (into the sequence).
         poses: ``(K, 27)`` their final poses (with the calibrated hand).
         vector: ``(52,)`` the calibrated shape vector (the model's dtype and device).
-        rounds: pose-shape alternations run. converged: the last round moved no entry by more than ``tol``.
-        objective: per round the Q function (data + prior) after its shape step, a list of floats.
+        rounds: mixture rounds run (0 with ``data_term="occupancy"``). converged: the last stage's last step (a
+            mixture round, or the occupancy stage's last L-BFGS iteration) moved no entry by more than ``tol``.
+        objective: per mixture round its objective (data + prior, per voxel) after its shape step, floats.
         ecm: the :class:`~torchhand.estimate.ecm.ECMInfo` of the last pose step.
+        occupancy: the occupancy stage's objective (mean cross-entropy per cell plus the prior) before and after
+            it, ``[before, after]`` (empty without that stage).
     """
 
     frames: torch.Tensor
@@ -130,6 +186,7 @@ class CalibrationInfo:
     converged: bool
     objective: list[float]
     ecm: ECMInfo
+    occupancy: list[float] = field(default_factory=list)
 
 
 def shape_prior(
@@ -187,6 +244,110 @@ def select_frames(poses: torch.Tensor, k: int, valid: torch.Tensor | None = None
 def _check_1d(t: torch.Tensor, n: int, name: str) -> None:
     if t.shape != (n,):
         raise ShapeError(f"{name}: expected shape ({n},), got {tuple(t.shape)}")
+
+
+def occupancy_cells(
+    points: torch.Tensor, mask: torch.Tensor, voxel_size: float, band: int = 2
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The grid cells around voxels, each labelled occupied or empty.
+
+    The voxels ``points (T, N, 3)`` (``mask (T, N)``) are taken as centres of one regular axis-aligned grid of
+    spacing ``voxel_size`` (its offset from the origin: the circular mean of the voxels' offsets, so any grid
+    phase works); a cell is occupied when a voxel rounds to it. The empty cells are those within ``band`` cells
+    (Chebyshev distance) of an occupied one.
+
+    Returns:
+        ``(cells, occupied, valid)``: ``(T, Q, 3)`` cell centres (the points' dtype and device; each frame's
+        occupied cells first, then its empty ones, padded with zeros), ``(T, Q)`` bool occupied, ``(T, Q)`` bool
+        real cells (not padding).
+    """
+    check_tensor(points, "T N 3", "points")
+    check_mask(mask, points, "mask")
+    if not (math.isfinite(voxel_size) and voxel_size > 0):
+        raise ValueError(f"occupancy_cells: voxel_size must be a positive number, got {voxel_size!r}")
+    if int(band) != band or band < 1:
+        raise ValueError(f"occupancy_cells: band must be an int >= 1, got {band!r}")
+    T, dev = points.shape[0], points.device
+    mask = mask.bool()
+    r = points.double() / voxel_size
+    frame = torch.nonzero(mask)[:, 0]
+    if frame.numel() == 0:
+        raise CalibrationError("occupancy_cells: no voxels")
+    angle = 2 * math.pi * r[mask]
+    phase = torch.atan2(angle.sin().mean(0), angle.cos().mean(0)) / (2 * math.pi)  # (3,) in cells
+    idx = (r[mask] - phase).round().long()
+    lo = idx.amin(0) - band
+    idx = idx - lo
+    M = int(idx.max()) + band + 1
+    radix = torch.tensor([M * M * M, M * M, M, 1], device=dev)
+
+    def encode(b, ijk):
+        return b * radix[0] + (ijk * radix[1:]).sum(-1)
+
+    occupied = torch.unique(encode(frame, idx))
+    step = torch.arange(-1, 2, device=dev)
+    offsets = torch.stack(torch.meshgrid(step, step, step, indexing="ij"), -1).reshape(-1, 3)
+    offsets = (offsets * radix[1:]).sum(-1)  # the 27 neighbours' key offsets (a frame never wraps: margins)
+    around = occupied
+    for _ in range(int(band)):
+        around = torch.unique((around[:, None] + offsets[None]).flatten())
+    empty = around[~torch.isin(around, occupied)]
+    keys = torch.cat([occupied, empty])
+    label = torch.cat([torch.ones_like(occupied, dtype=torch.bool), torch.zeros_like(empty, dtype=torch.bool)])
+    b = keys // radix[0]
+    order = torch.sort(b * 2 + (~label).long(), stable=True).indices  # by frame, occupied first
+    keys, label, b = keys[order], label[order], b[order]
+    ijk = torch.stack([(keys // radix[1]) % M, (keys // radix[2]) % M, keys % M], -1) + lo
+    counts = torch.bincount(b, minlength=T)
+    first = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(len(keys), device=dev) - first[b]
+    Q = int(counts.max())
+    cells = points.new_zeros(T, Q, 3)
+    cells[b, slot] = ((ijk.double() + phase) * voxel_size).to(points.dtype)
+    occ = torch.zeros(T, Q, dtype=torch.bool, device=dev)
+    occ[b, slot] = label
+    valid = torch.zeros(T, Q, dtype=torch.bool, device=dev)
+    valid[b, slot] = True
+    return cells, occ, valid
+
+
+def cylinder_sdf(x: torch.Tensor, start: torch.Tensor, end: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """Signed distances of points to flat-capped solid cylinders (negative inside).
+
+    Args:
+        x: ``(..., 3)`` points. start, end: ``(..., 3)`` the cylinders' cap centres; radius: ``(...)``; all
+            broadcast together.
+
+    Returns:
+        ``(...)`` the signed distance to each cylinder's surface (the exact Euclidean one: inside, minus the
+        distance to the nearest of side and caps; outside, the distance to the solid). Differentiable in all
+        inputs (a point on the axis or on a rim edge gets a finite gradient).
+    """
+    axis = end - start
+    length = axis.norm(dim=-1).clamp(min=1e-12)
+    rel = x - start
+    t = (rel * axis).sum(-1) / length
+    rad = ((rel * rel).sum(-1) - t * t).clamp(min=1e-18).sqrt()
+    dr = rad - radius
+    dz = (t - length / 2).abs() - length / 2
+    outside = (dr.clamp(min=0).square() + dz.clamp(min=0).square()).clamp(min=1e-18).sqrt()
+    return torch.maximum(dr, dz).clamp(max=0) + torch.where((dr > 0) | (dz > 0), outside, torch.zeros_like(outside))
+
+
+def _nearest_cylinders(cells, start, end, radius, k: int) -> torch.Tensor:
+    """``(T, Q, k)`` indices of each cell's ``k`` nearest cylinders (by signed distance), one frame at a time."""
+    out = []
+    for b in range(cells.shape[0]):
+        d = cylinder_sdf(cells[b][:, None], start[b][None], end[b][None], radius)  # (Q, P)
+        out.append(d.topk(min(k, d.shape[-1]), dim=-1, largest=False).indices)
+    return torch.stack(out)
+
+
+def _union_sdf(cells, start, end, radius, near) -> torch.Tensor:
+    """``(T, Q)`` signed distance of the cells to the union of their ``near (T, Q, k)`` cylinders."""
+    b = torch.arange(cells.shape[0], device=cells.device)[:, None, None]
+    d = cylinder_sdf(cells[:, :, None], start[b, near], end[b, near], radius[near])
+    return d.amin(-1)
 
 
 def calibrate_shape(
@@ -292,7 +453,8 @@ def calibrate_shape(
     converged = False
     rounds = 0
     info = None
-    for rounds in range(1, config.rounds + 1):  # noqa: B007
+    mixture_rounds = 0 if config.data_term == "occupancy" else config.rounds
+    for rounds in range(1, mixture_rounds + 1):  # noqa: B007
         pose, log_w, info = ecm(hand, pts, msk, pose, log_weights=log_w, config=ecm_config)
         v0 = hand.shape_vector.detach().clone()
         p0 = pose.detach().clone()
@@ -328,8 +490,89 @@ def calibrate_shape(
         if float((v - v0).abs().max()) <= config.tol:
             converged = True
             break
+    occupancy: list[float] = []
+    if config.data_term != "mixture":
+        pose, occupancy, converged = _occupancy_stage(
+            hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo, scale
+        )
     with torch.no_grad():
         pose, log_w, info = ecm(hand, pts, msk, pose, log_weights=log_w, config=ecm_config)
     vector = hand.shape_vector.detach().clone()
     out = HandShape.from_vector(vector, name="calibrated")
-    return out, CalibrationInfo(frames, pose, vector, rounds, converged, history, info)
+    return out, CalibrationInfo(frames, pose, vector, rounds, converged, history, info, occupancy)
+
+
+class _Cylinders(torch.nn.Module):
+    """A hand's posed cylinders as a module's forward, for :func:`torch.func.functional_call` on its shape."""
+
+    def __init__(self, hand: HandModel):
+        super().__init__()
+        self.hand = hand
+
+    def forward(self, pose):
+        return self.hand.cylinders(pose)
+
+
+def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo, scale):
+    """The final stage: L-BFGS on the free shape entries and the K poses, minimising the grid cells' binary
+    cross-entropy against the cylinders' soft occupancy plus the prior (per cell). Updates ``hand.shape_vector``
+    in place; returns the clamped poses, the objective ``[before, after]`` and whether L-BFGS's last step moved
+    no shape entry by more than ``config.tol``."""
+    dt, dev = hand.shape_vector.dtype, pts.device
+    v = config.voxel_size
+    if v is None:
+        given = config.ecm.voxel_size
+        v = float(given) if isinstance(given, int | float) else float(estimate_voxel_size(pts, msk).median())
+    cells, occupied, valid = occupancy_cells(pts, msk, v, config.occupancy_band)
+    target = occupied.to(dt)
+    weight = valid.to(dt)
+    count = weight.sum()
+    wrapper = _Cylinders(hand)
+    v0 = hand.shape_vector.detach().clone()
+    p0 = pose.detach().clone()
+    with torch.no_grad():
+        start, end, radius, _ = wrapper(p0)
+        near = _nearest_cylinders(cells, start, end, radius, config.occupancy_cylinders)
+    n = len(free_idx)
+
+    def unpack(u):
+        vector = torch.maximum(v0.index_add(0, free_idx, 1e-3 * u[:n]), lo)
+        return vector, p0 + scale * u[n:].reshape(p0.shape)
+
+    def objective(vector, p):
+        start, end, radius, _ = torch.func.functional_call(wrapper, {"hand.shape_vector": vector}, (p,))
+        d = _union_sdf(cells, start, end, radius, near)
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(
+            -d / config.occupancy_softness, target, weight=weight, reduction="sum"
+        )
+        e = vector - prior_mean
+        return (bce + 0.5 * e @ prior_prec @ e) / count
+
+    u = torch.zeros(n + p0.numel(), dtype=dt, device=dev, requires_grad=True)
+    opt = torch.optim.LBFGS(
+        [u],
+        lr=1.0,
+        max_iter=config.occupancy_iters,
+        tolerance_grad=0.0,
+        tolerance_change=0.0,
+        line_search_fn="strong_wolfe",
+    )
+
+    def closure():
+        opt.zero_grad()
+        f = objective(*unpack(u))
+        f.backward()
+        return f
+
+    with torch.no_grad():
+        before = float(objective(v0, p0))
+    with torch.enable_grad():
+        opt.step(closure)
+    with torch.no_grad():
+        vector, p = unpack(u)
+        hand.shape_vector.copy_(vector)
+        p = hand.clamp(p)
+        after = float(objective(vector, p))
+        state = opt.state[u]
+        last = 1e-3 * float((state["t"] * state["d"][:n]).abs().max()) if "d" in state else math.inf
+    return p, [before, after], last <= config.tol
