@@ -20,6 +20,7 @@ from torchhand.bench.calibrate import CalibrateBenchConfig
 from torchhand.bench.ecm import EcmBenchConfig
 from torchhand.bench.init import InitBenchConfig
 from torchhand.bench.labels import LabelsBenchConfig
+from torchhand.bench.mismatch import MismatchBenchConfig
 from torchhand.bench.model import ModelBenchConfig
 from torchhand.bench.observe import ObserveBenchConfig
 from torchhand.bench.prior import PriorBenchConfig
@@ -105,6 +106,7 @@ def tiny_run(tmp_path_factory):
         "refiner": RefinerBenchConfig(batch=2, step_batch=2, mode_batch=1, rounds=1, compile_step=False, **common),
         "calibrate": CalibrateBenchConfig(hands=1, motion_frames=4, frames=2, voxel_size=0.005, rounds=1,
                                           shape_iters=3, **common),
+        "mismatch": MismatchBenchConfig.for_device("cpu", quick=True, timing=TINY_TIMING, out_dir=str(out)),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -117,6 +119,16 @@ def test_calibrate_suite(tiny_run):
     assert row["frames"] == 2 and row["track_ratio"] == pytest.approx(row["track_calibrated_mm"] / row["track_true_mm"])
     assert all(math.isfinite(row[k]) and row[k] >= 0 for k in ("length_max_mm", "radius_max_mm", "track_true_mm"))
     assert set(c["targets"]) == {"length_max_mm<2", "radius_max_mm<1", "track_ratio<1.2"}
+
+
+def test_mismatch_suite(tiny_run):
+    m = tiny_run[0]["suites"]["mismatch"]
+    fits = {(r["data"], r["hand"], r["fit"]) for r in m["rows"]}
+    assert ("fist hull 8 cams", "default", "hull-aware + low-lag") in fits
+    assert ("realistic hull 8 cams", "calibrated", "optimum") in fits
+    assert ("realistic solid", "true", "today") in fits and ("fist solid", "default", "hull-aware") not in fits
+    assert all(math.isfinite(r["mean_mm"]) and r["max_mm"] >= r["mean_mm"] >= 0 for r in m["rows"])
+    assert len(m["calibration"]) == 2 and len(m["targets"]) == 6
 
 
 def test_default_run_keeps_carving_tracking_and_baseline(default_run):

@@ -42,6 +42,8 @@ _LAZY = {
     "calibrate_shape": "torchhand.estimate.calibrate",
     "CalibrationConfig": "torchhand.estimate.calibrate",
     "CalibrationInfo": "torchhand.estimate.calibrate",
+    "fit_hull": "torchhand.estimate.hull",
+    "HullConfig": "torchhand.estimate.hull",
     "nn": "torchhand.nn",
     "SolverInfo": "torchhand.solver",
     "gauss_newton": "torchhand.solver",
@@ -51,6 +53,7 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 if TYPE_CHECKING:
     from torchhand.estimate.calibrate import CalibrationConfig, CalibrationInfo, calibrate_shape
     from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+    from torchhand.estimate.hull import HullConfig, fit_hull
     from torchhand.estimate.initialize import InitConfig, InitInfo, initialize
     from torchhand.estimate.tracker import TrackResult, track
     from torchhand.hand.model import HandModel
@@ -72,6 +75,8 @@ __all__ = [
     "calibrate_shape",
     "CalibrationConfig",
     "CalibrationInfo",
+    "fit_hull",
+    "HullConfig",
     "HandShape",
     "PARAM_NAMES",
     "JOINT_NAMES",

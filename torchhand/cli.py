@@ -295,6 +295,14 @@ def _add_track(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="calibrate the hand's shape first (as torchhand calibrate, 10 frames), then track with it",
     )
+    p.add_argument(
+        "--hull-aware",
+        action="store_true",
+        help="voxels are a visual hull: leave out the phantom volume the pose's own hull predicts (the file's cameras)",
+    )
+    p.add_argument(
+        "--low-lag", action="store_true", help="stop each frame's EM on the pose step alone (ECMConfig.low_lag)"
+    )
 
 
 def _add_hand_choice(p: argparse.ArgumentParser) -> None:
@@ -328,12 +336,19 @@ def _run_track(args: argparse.Namespace) -> int:
     model = item.hand.model().to(device)
     points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
     cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
+    if args.low_lag:
+        cfg = ECMConfig.low_lag(method=args.method, outliers=not args.no_outliers)
+    if args.hull_aware:
+        if args.no_outliers:
+            raise TorchhandError("--hull-aware: needs the outlier component (drop --no-outliers)")
+        T_cw = item.sequence.cameras_T_cam_world.to(device=model.device, dtype=model.dtype)
+        start["camera_centers"] = -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]
     t0 = time.perf_counter()
     recover = not args.no_recover
-    extra = {}
+    extra = {"hull_aware": int(args.hull_aware), "low_lag": int(args.low_lag)}
     if getattr(args, "calibrate", False):
         model, _ = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, args, recover)
-        extra = {"calibrated": 1}
+        extra["calibrated"] = 1
     res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, recover=recover, **start)
     dt = time.perf_counter() - t0
     write_result(
@@ -623,7 +638,7 @@ def _add_bench(p: argparse.ArgumentParser) -> None:
         "--suite",
         metavar="NAMES",
         help="comma-separated suites among model, observe, ecm, accuracy, baseline, startup, prior, labels, init, "
-        "refiner, calibrate, or 'all' (default: carving, tracking and the Adam baseline)",
+        "refiner, calibrate, mismatch, or 'all' (default: carving, tracking and the Adam baseline)",
     )
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")

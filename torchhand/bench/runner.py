@@ -22,7 +22,20 @@ from pathlib import Path
 
 import torch
 
-from torchhand.bench import accuracy, baseline, calibrate, ecm, init, labels, model, observe, prior, refiner, startup
+from torchhand.bench import (
+    accuracy,
+    baseline,
+    calibrate,
+    ecm,
+    init,
+    labels,
+    mismatch,
+    model,
+    observe,
+    prior,
+    refiner,
+    startup,
+)
 from torchhand.bench.suite import Suite, SuiteConfig
 from torchhand.bench.timing import calibration_ms, check_device, machine_info, write_json
 from torchhand.errors import TorchhandError
@@ -32,7 +45,8 @@ __all__ = ["SUITES", "DEFAULT_RUN", "parse_suites", "suite_configs", "run_suites
 #: every suite, in the order ``all`` runs them
 SUITES: dict[str, Suite] = {s.name: s for s in (model.SUITE, observe.SUITE, ecm.SUITE, accuracy.SUITE,
                                                 baseline.SUITE, startup.SUITE, prior.SUITE, labels.SUITE,
-                                                init.SUITE, refiner.SUITE, calibrate.SUITE)}  # fmt: skip
+                                                init.SUITE, refiner.SUITE, calibrate.SUITE,
+                                                mismatch.SUITE)}  # fmt: skip
 #: ``torchhand bench`` without ``--suite``: suites and the settings that keep it to what it ran before suites
 DEFAULT_RUN: dict[str, dict] = {
     "observe": {"workloads": ("carving",)},

@@ -57,6 +57,10 @@ class ECMConfig:
         max_iters: EM iteration cap per frame.
         tol: convergence when the log-likelihood changes by less than ``tol`` per voxel ...
         step_tol: ... and no pose parameter moved by more than ``step_tol`` (metres / radians).
+        stop: the exact loop's convergence test: ``"gain"`` (both of the above) or ``"step"`` (the pose step
+            alone, ``tol`` unused: EM's small likelihood gains far from the optimum under fast motion no longer
+            stop it; :meth:`low_lag` pairs it with a tighter ``step_tol`` and more iterations). The paper loop
+            always uses both.
         m_iters: Gauss-Newton iterations inside one paper M-step (the exact M-step takes one damped step per
             EM iteration, accepted on the observed-data log-posterior).
         outliers: add the uniform outlier component.
@@ -112,12 +116,22 @@ class ECMConfig:
     voxel_size: float | torch.Tensor | None = None
     damping: DampingPolicy = ECM_DAMPING
     sparse_fraction: float = 0.02
+    stop: str = "gain"
+
+    @classmethod
+    def low_lag(cls, **overrides) -> ECMConfig:
+        """The settings for tracking with less lag: ``stop="step"``, ``step_tol=1e-3``, ``max_iters=100`` (about
+        twice the iterations of the defaults; ``torchhand bench --suite mismatch`` measures both), with
+        ``overrides``."""
+        return cls(**{"stop": "step", "step_tol": 1e-3, "max_iters": 100, **overrides})
 
     def __post_init__(self):
         if self.outlier_density not in ("box", "occupied"):
             raise ValueError(f"ECMConfig.outlier_density: expected 'box' or 'occupied', got {self.outlier_density!r}")
         if self.method not in ("exact", "paper"):
             raise ValueError(f"ECMConfig.method: expected 'exact' or 'paper', got {self.method!r}")
+        if self.stop not in ("gain", "step"):
+            raise ValueError(f"ECMConfig.stop: expected 'gain' or 'step', got {self.stop!r}")
         if not self.sparse_fraction >= 0:
             raise ValueError(f"ECMConfig.sparse_fraction: expected a fraction >= 0, got {self.sparse_fraction!r}")
 
@@ -491,7 +505,9 @@ def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: Exac
     loglik = torch.where(accept, e.loglik, state.loglik)
     step = lm_step(lm, model.lower, model.upper)
     small = step.abs().amax(-1) < config.step_tol
-    lm.converged = lm.converged | (accept & (gain < config.tol) & small) | lm.stalled(config.damping)
+    if config.stop == "gain":
+        small = small & (gain < config.tol)
+    lm.converged = lm.converged | (accept & small) | lm.stalled(config.damping)
     return ExactState(lm, log_weights, loglik), step
 
 

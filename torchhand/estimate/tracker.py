@@ -12,6 +12,7 @@ from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
+from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull
 from torchhand.estimate.initialize import InitConfig, initialize
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
@@ -105,6 +106,8 @@ def track(
     init_config: InitConfig | None = None,
     recover: bool = False,
     health: HealthConfig | None = None,
+    camera_centers: torch.Tensor | None = None,
+    hull: HullConfig | None = None,
 ) -> TrackResult:
     """Track S sequences of T voxel frames together.
 
@@ -125,6 +128,10 @@ def track(
             hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next frame
             starts from it without a velocity. Off by default (the health score is computed anyway); the check
             reads one flag per frame from the device.
+        camera_centers: ``(C, 3)`` or ``(S, C, 3)``, the centres of the cameras that carved the voxels (visual
+            hulls): each frame is fitted hull-aware (:func:`~torchhand.estimate.hull.fit_hull` with ``hull``), the
+            voxels that the start pose's own visual hull holds outside its solid (the phantom volume between
+            curled fingers) left out. For filled solids it changes little; leave it None for them.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
@@ -163,6 +170,8 @@ def track(
         # the voxel spacing is a property of the sequence: estimate it once, from its first frame with voxels
         config = dataclasses.replace(config, voxel_size=sequence_voxel_size(points, mask))
     init_config = dataclasses.replace(init_config or InitConfig(), ecm=config)
+    if camera_centers is not None:
+        camera_centers = camera_centers_for(camera_centers, S, model) - offset[:, None]
     if init_pose is not None:
         pose = model.clamp(init_pose.to(model.dtype))
         pose[:, PALM_T] = pose[:, PALM_T] - offset
@@ -181,7 +190,10 @@ def track(
         if velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
         pts_t, mask_t = points[:, t] - offset[:, None], mask[:, t]
-        new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
+        if camera_centers is None:
+            new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
+        else:
+            new_pose, new_lw, info, _ = fit_hull(model, pts_t, mask_t, start, camera_centers, log_weights, config, hull)
         # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
         skip = info.empty | info.sparse
         n_valid = mask_t.sum(-1)

@@ -40,6 +40,7 @@ __all__ = [
     "random_motion",
     "named_pose",
     "static",
+    "fist_closing",
     "from_array",
 ]
 
@@ -330,6 +331,34 @@ def static(model, name: str, frames: int, palm=None) -> torch.Tensor:
     """The named pose :func:`named_pose` repeated over ``frames`` frames: ``(T, 27)``."""
     T = _frames(frames)
     return named_pose(model, name, palm).expand(T, NUM_PARAMS).clone()
+
+
+def fist_closing(model, frames: int = 12, closing: int = 8, palm=None) -> torch.Tensor:
+    """A fast fist: the ``"open"`` hand closes into the ``"fist"`` (:func:`named_pose`) in ``closing`` frames, then
+    holds it for the rest.
+
+    Frame ``t < closing`` is ``open + s (fist - open)`` with the raised cosine ``s = (1 - cos(pi t / (closing -
+    1))) / 2`` (``s = 1`` from frame ``closing - 1`` on; the largest step, mid-way, moves the finger joints about
+    0.4 rad for the default 8 frames). Curled fingers are the visual hull's worst case: the space between the
+    fingers and the palm is carved as solid (:mod:`torchhand.estimate.hull`).
+
+    Args:
+        model: the :class:`~torchhand.hand.model.HandModel`.
+        frames: ``T >= 2``. closing: frames of the closing, ``2 <= closing <= T``.
+        palm: ``(6,)`` palm placement, fixed; default the origin, unrotated.
+
+    Returns:
+        poses ``(T, 27)`` in the model's dtype and device.
+    """
+    T = _frames(frames, 2)
+    n = _frames(closing, 2)
+    if n > T:
+        raise TorchhandError(f"closing: expected at most frames={T} frames, got {n}")
+    a = named_pose(model, "open", palm).detach().to("cpu", torch.float64)
+    b = named_pose(model, "fist", palm).detach().to("cpu", torch.float64)
+    u = (torch.arange(T, dtype=torch.float64) / (n - 1)).clamp(max=1.0)
+    s = 0.5 - 0.5 * torch.cos(math.pi * u)
+    return _finish(model, a + s[:, None] * (b - a))
 
 
 # ---------------------------------------------------------------------------------------------- arrays

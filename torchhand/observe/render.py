@@ -21,6 +21,7 @@ from collections.abc import Sequence
 import torch
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_shape, check_tensor
+from torchhand.hand.rays import ray_cylinder_hit, ray_interval_hit
 from torchhand.observe.cameras import Cameras
 
 __all__ = [
@@ -29,65 +30,6 @@ __all__ = [
     "flip_pixels",
     "drop_camera",
 ]
-
-
-def ray_cylinder_hit(
-    dirs: torch.Tensor,
-    start: torch.Tensor,
-    end: torch.Tensor,
-    radius: torch.Tensor,
-) -> torch.Tensor:
-    """Whether rays from the origin meet solid cylinders (the reference kernel, any broadcastable shapes).
-
-    Args:
-        dirs: ray directions ``(..., 3)`` (rays ``s * dirs`` with ``s >= 0``, from the origin; any length).
-        start: cylinder start points ``(..., 3)``, in the frame of the rays.
-        end: cylinder end points ``(..., 3)``.
-        radius: cylinder radii ``(...)``.
-
-    Returns:
-        ``(...)`` bool, broadcast over the inputs.
-    """
-    axis = end - start
-    length = axis.norm(dim=-1)
-    fallback = torch.zeros_like(axis)
-    fallback[..., 2] = 1.0
-    a = torch.where((length > 0)[..., None], axis / length.clamp_min(1e-30)[..., None], fallback)
-    o = -start
-    oa = (o * a).sum(-1)
-    da = (dirs * a).sum(-1)
-    od = (o * dirs).sum(-1)
-    dd = (dirs * dirs).sum(-1)
-    oo = (o * o).sum(-1)
-    return _hit(da, od, dd, oa, oo - oa * oa - radius * radius, length)
-
-
-def _hit(
-    da: torch.Tensor, od: torch.Tensor, dd: torch.Tensor, oa: torch.Tensor, cc: torch.Tensor, length: torch.Tensor
-) -> torch.Tensor:
-    """Interval test shared by the reference and the tiled kernel.
-
-    ``da = d.a``, ``od = o.d``, ``dd = |d|^2``, ``oa = o.a``, ``cc = |o_perp|^2 - r^2`` and ``length = L``, where
-    ``o`` is the ray origin relative to the cylinder start.
-    """
-    A = dd - da * da  # |d_perp|^2
-    Bq = od - oa * da  # o_perp . d_perp
-    disc = Bq * Bq - A * cc
-    par = A <= 1e-12 * dd  # ray parallel to the axis
-    sq = disc.clamp_min(0).sqrt()
-    inv_a = 1.0 / torch.where(par, torch.ones_like(A), A)
-    inf = torch.full_like(A, float("inf"))
-    inside_line = cc <= 0
-    s1 = torch.where(par, torch.where(inside_line, -inf, inf), (-Bq - sq) * inv_a)
-    s2 = torch.where(par, torch.where(inside_line, inf, -inf), (-Bq + sq) * inv_a)
-    # slab 0 <= oa + s da <= L
-    ta = -oa / da
-    tb = (length - oa) / da
-    t1 = torch.minimum(ta, tb)
-    t2 = torch.maximum(ta, tb)
-    lo = torch.maximum(torch.maximum(s1, t1), torch.zeros_like(s1))
-    hi = torch.minimum(s2, t2)
-    return (disc >= 0) & (lo <= hi)
 
 
 def _prepare(start, end, radius, valid):
@@ -224,7 +166,7 @@ def render_silhouettes(
             da = dx * aa[:, 0:1] + dy * aa[:, 1:2] + aa[:, 2:3]
             od = dx * oo_[:, 0:1] + dy * oo_[:, 1:2] + oo_[:, 2:3]
             dd = dx * dx + dy * dy + 1.0
-            hit = _hit(da, od, dd, oa[b_, c_, p_, None], cc[b_, c_, p_, None], length[b_, c_, p_, None])
+            hit = ray_interval_hit(da, od, dd, oa[b_, c_, p_, None], cc[b_, c_, p_, None], length[b_, c_, p_, None])
             flat = (((b_ - b0) * C + c_) * nty + ty_) * ntx + tx_
             out.index_add_(0, flat, hit.to(torch.int32))
         img = out.view(b1 - b0, C, nty, ntx, T, T).permute(0, 1, 2, 4, 3, 5).reshape(b1 - b0, C, nty * T, ntx * T)
