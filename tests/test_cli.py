@@ -69,6 +69,28 @@ def test_simulate_carve_track_round_trip(tmp_path, capsys):
     assert f"mean keypoint error {err.mean():.2f} mm (worst frame {err.max():.2f} mm)" in out
 
 
+def test_track_hull_aware_and_low_lag(tmp_path, capsys):
+    """track --hull-aware (the file's cameras) --low-lag on a carved hull: recorded in the result's attributes."""
+    import torch
+
+    from torchhand.data import read_result, read_sequence
+    from torchhand.eval.metrics import mean_keypoint_error
+
+    torch.set_num_threads(1)
+    seq = tmp_path / "fist.h5"
+    args = ["simulate", "--motion", "fist", "--frames", "2", "--voxel-size", "0.005", "--cameras", "6"]
+    assert main([*args, "--resolution", "96", "--voxels", "hull", "--out", str(seq)]) == 0
+    res = tmp_path / "res.h5"
+    assert main(["track", str(seq), "--out", str(res), "--hull-aware", "--low-lag"]) == 0
+    r = read_result(res)
+    assert r["attrs"]["hull_aware"] == 1 and r["attrs"]["low_lag"] == 1
+    err = mean_keypoint_error(r["keypoints"], read_sequence(seq).keypoints) * 1e3
+    assert bool(torch.isfinite(err).all()) and float(err.mean()) < 10.0
+    capsys.readouterr()
+    assert main(["track", str(seq), "--out", str(tmp_path / "r2.h5"), "--hull-aware", "--no-outliers"]) == 1
+    assert "--hull-aware" in capsys.readouterr().err
+
+
 def test_simulate_and_track_errors(tmp_path, capsys):
     assert main(["simulate", "--poses", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x.h5")]) == 1
     assert capsys.readouterr().err.count("\n") == 1

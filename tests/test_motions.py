@@ -10,6 +10,7 @@ from torchhand.hand.motions import (
     DIGIT_JOINTS,
     FLEXION_JOINTS,
     NAMED_POSES,
+    fist_closing,
     from_array,
     named_pose,
     random_motion,
@@ -48,7 +49,7 @@ def test_joint_tables_partition_the_joints():
 def test_every_motion_shape_dtype_device_limits(device, dtype):
     model = HandModel(dtype=dtype).to(device)
     motions = [wave(model), wave(model, 23, amplitude=3.0), random_motion(model, 40, seed=0)]
-    motions += [static(model, n, 7) for n in NAMED_POSES]
+    motions += [static(model, n, 7) for n in NAMED_POSES] + [fist_closing(model)]
     motions += [from_array(model, np.random.default_rng(0).normal(0.0, 2.0, (5, 27)))]
     for poses in motions:
         assert poses.ndim == 2 and poses.shape[1] == 27
@@ -209,6 +210,21 @@ def test_named_poses_limits_static_and_errors(model64):
         named_pose(model64, "wave")
     with pytest.raises(TorchhandError, match="frames"):
         static(model64, "open", 0)
+
+
+def test_fist_closing(model64):
+    p = fist_closing(model64, frames=10, closing=6)
+    assert p.shape == (10, 27)
+    assert torch.allclose(p[0], named_pose(model64, "open")) and torch.allclose(p[5], named_pose(model64, "fist"))
+    assert torch.equal(p[5:], p[5].expand(5, 27))  # held
+    step = (p[1:6] - p[:5]).abs().amax(-1)
+    assert bool((step > 0).all()) and float(step[2]) == pytest.approx(float(step.max()))  # fastest mid-way
+    palm = torch.arange(6, dtype=torch.float64) / 10
+    assert torch.equal(fist_closing(model64, palm=palm)[:, :6], palm.expand(12, 6))
+    with pytest.raises(TorchhandError, match="closing"):
+        fist_closing(model64, frames=4, closing=5)
+    with pytest.raises(TorchhandError, match="frames"):
+        fist_closing(model64, frames=1)
 
 
 # ---------------------------------------------------------------------------------------------- from_array
