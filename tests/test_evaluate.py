@@ -132,6 +132,33 @@ def test_results_independent_of_batching(single, data, tmp_path, one_thread):
     assert rep["plots"] is None and not (tmp_path / "plots").exists()
 
 
+def test_hull_aware_eval_batches_rigs_of_different_sizes(model32, tmp_path, one_thread, capsys):
+    """--hull-aware --low-lag on two hull sequences of 3 and 4 cameras: one batch (the 3-camera rig padded by a
+    repeated camera) gives the results of one sequence per batch; the settings record both flags."""
+    d = tmp_path / "hulls"
+    d.mkdir()
+    fist = motions.fist_closing(model32, frames=3, closing=3)
+    for C in (3, 4):
+        sim = SimulationConfig(voxels="hull", cameras=C, resolution=64, voxel_size=0.005)
+        write_sequence(d / f"fist_{C}.h5", simulate_sequence(model32, fist, sim))
+    reports = []
+    for batch in ("2", "1"):
+        out = tmp_path / f"report_{batch}"
+        argv = ["eval", str(d), "--out", str(out), "--hull-aware", "--low-lag", "--batch-size", batch, "--no-plots"]
+        assert main(argv) == 0
+        reports.append((out, json.loads((out / "report.json").read_text())))
+    (out2, r2), (out1, r1) = reports
+    assert r2["settings"]["hull_aware"] is True and r2["settings"]["low_lag"] is True
+    for a, b in zip(r2["sequences"], r1["sequences"], strict=True):
+        ra, rb = read_result(out2 / a["result"]), read_result(out1 / b["result"])
+        torch.testing.assert_close(ra["keypoints"], rb["keypoints"], rtol=1.2e-7, atol=1e-7)
+    plain = tmp_path / "plain"
+    assert main(["eval", str(d), "--out", str(plain), "--no-plots"]) == 0
+    r0 = json.loads((plain / "report.json").read_text())
+    assert r0["settings"]["hull_aware"] is False
+    capsys.readouterr()
+
+
 def test_carves_sequences_without_points_and_inits_from_keypoints(model32, tmp_path, one_thread):
     poses = motions.wave(model32, 50)[:3]
     seq = simulate_sequence(model32, poses, dataclasses.replace(SIM, voxels="none"))

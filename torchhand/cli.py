@@ -295,6 +295,11 @@ def _add_track(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="calibrate the hand's shape first (as torchhand calibrate, 10 frames), then track with it",
     )
+    _add_fit_flags(p)
+
+
+def _add_fit_flags(p: argparse.ArgumentParser) -> None:
+    """``--hull-aware`` and ``--low-lag`` of the commands that track files (track, eval)."""
     p.add_argument(
         "--hull-aware",
         action="store_true",
@@ -470,6 +475,7 @@ def _add_eval(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=32, help="sequences tracked together (0: all)")
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving files without /points")
     _add_hand_choice(p)
+    _add_fit_flags(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
         "--resume",
@@ -489,7 +495,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         recover=not args.no_recover, velocity=not args.no_velocity, device=args.device, dtype=args.dtype,
         batch_size=args.batch_size,
         voxel_size=args.voxel_size, hand=args.hand, side=args.side, override_hand=args.override_hand,
-        plots=not args.no_plots, resume=args.resume,
+        plots=not args.no_plots, resume=args.resume, hull_aware=args.hull_aware, low_lag=args.low_lag,
     )  # fmt: skip
     report = evaluate(cfg)
     if report is None:  # a torchrun process other than rank 0

@@ -106,6 +106,9 @@ class EvalConfig:
         plots: write the PNG plots.
         failure_threshold: metres, see :func:`torchhand.eval.metrics.failure_rate`.
         resume: reuse the stored result of every sequence whose input file and settings match (module docstring).
+        hull_aware: the voxels are visual hulls: track hull-aware with each file's camera centres
+            (:mod:`torchhand.estimate.hull`; sequences with fewer cameras than their batch's most repeat one).
+        low_lag: track with ``ECMConfig.low_lag()`` (EM stops on the pose step alone).
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -125,6 +128,8 @@ class EvalConfig:
     plots: bool = True
     failure_threshold: float = 0.020
     resume: bool = False
+    hull_aware: bool = False
+    low_lag: bool = False
 
     def __post_init__(self):
         if self.init not in ("pose", "keypoints", "auto", None):
@@ -136,6 +141,8 @@ class EvalConfig:
         if not self.voxel_size > 0:
             raise TorchhandError(f"voxel_size: expected > 0, got {self.voxel_size}")
         ECMConfig(method=self.method)  # validates the method
+        if self.hull_aware and not self.outliers:
+            raise TorchhandError("hull_aware: needs the outlier component (outliers=True)")
 
 
 def find_sequences(inputs: list[str | os.PathLike]) -> list[Path]:
@@ -198,6 +205,8 @@ def result_settings(config: EvalConfig) -> dict[str, object]:
         "hand_urdf_sha256": None if asked is None else hashlib.sha256(asked.urdf.encode("utf-8")).hexdigest(),
         "side": config.side,
         "override_hand": bool(config.override_hand),
+        "hull_aware": bool(config.hull_aware),
+        "low_lag": bool(config.low_lag),
         "device": torch.device(config.device).type,
         "torchhand": __version__,
     }
@@ -215,6 +224,10 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
     dev = model.device
     points, mask, start = stack_inputs(items, items[0].init, dev, model.dtype)
     ecm_config = ECMConfig(method=config.method, outliers=config.outliers)
+    if config.low_lag:
+        ecm_config = ECMConfig.low_lag(method=config.method, outliers=config.outliers)
+    if config.hull_aware:
+        start = {**start, "camera_centers": _camera_centers(items, dev, model.dtype)}
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     t0 = time.perf_counter()
@@ -227,6 +240,18 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
         T = it.num_frames
         out.append(type(res)(**{f.name: getattr(res, f.name)[s : s + 1, :T].cpu() for f in dataclasses.fields(res)}))
     return out, seconds
+
+
+def _camera_centers(items: list, device, dtype) -> torch.Tensor:
+    """The camera centres ``(S, C, 3)`` of loaded sequences; a sequence with fewer than the most cameras repeats
+    its first (a repeated camera changes no hull test)."""
+    centers = []
+    for it in items:
+        T_cw = it.sequence.cameras_T_cam_world.to(torch.float64)
+        centers.append(-(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0])
+    C = max(c.shape[0] for c in centers)
+    padded = [torch.cat([c, c[:1].expand(C - c.shape[0], 3)]) for c in centers]
+    return torch.stack(padded).to(device=device, dtype=dtype)
 
 
 def _stored_record(index: int, path: Path, identity: dict, settings: str, config: EvalConfig) -> SequenceRecord | None:
