@@ -298,6 +298,21 @@ def _add_track(p: argparse.ArgumentParser) -> None:
     _add_fit_flags(p)
 
 
+def _fit_settings(args: argparse.Namespace, item, model, outliers: bool = True) -> tuple:
+    """The ECM settings and the extra ``track`` keywords of ``--low-lag`` and ``--hull-aware`` (the camera centres
+    of the file ``item`` holds)."""
+    from torchhand.estimate import ECMConfig
+
+    make = ECMConfig.low_lag if args.low_lag else ECMConfig
+    cfg = make(method=args.method, outliers=outliers)
+    if not args.hull_aware:
+        return cfg, {}
+    if not outliers:
+        raise TorchhandError("--hull-aware: needs the outlier component (drop --no-outliers)")
+    T_cw = item.sequence.cameras_T_cam_world.to(device=model.device, dtype=model.dtype)
+    return cfg, {"camera_centers": -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]}
+
+
 def _add_fit_flags(p: argparse.ArgumentParser) -> None:
     """``--hull-aware`` and ``--low-lag`` of the commands that track files (track, eval)."""
     p.add_argument(
@@ -327,7 +342,7 @@ def _run_track(args: argparse.Namespace) -> int:
     import time
 
     from torchhand.data.result import write_result
-    from torchhand.estimate import ECMConfig, track
+    from torchhand.estimate import track
     from torchhand.eval.metrics import mean_keypoint_error
     from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
 
@@ -340,14 +355,8 @@ def _run_track(args: argparse.Namespace) -> int:
     )
     model = item.hand.model().to(device)
     points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
-    cfg = ECMConfig(method=args.method, outliers=not args.no_outliers)
-    if args.low_lag:
-        cfg = ECMConfig.low_lag(method=args.method, outliers=not args.no_outliers)
-    if args.hull_aware:
-        if args.no_outliers:
-            raise TorchhandError("--hull-aware: needs the outlier component (drop --no-outliers)")
-        T_cw = item.sequence.cameras_T_cam_world.to(device=model.device, dtype=model.dtype)
-        start["camera_centers"] = -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]
+    cfg, fit_kw = _fit_settings(args, item, model, outliers=not args.no_outliers)
+    start.update(fit_kw)
     t0 = time.perf_counter()
     recover = not args.no_recover
     extra = {"hull_aware": int(args.hull_aware), "low_lag": int(args.low_lag)}
@@ -423,12 +432,12 @@ def _add_calibrate(p: argparse.ArgumentParser) -> None:
     _add_hand_choice(p)
     p.add_argument("--device", default="cpu")
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving when the file has no /points")
+    _add_fit_flags(p)
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
     import time
 
-    from torchhand.estimate import ECMConfig
     from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
 
     device = check_device(args.device)
@@ -443,7 +452,8 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     model = item.hand.model().to(device)
     points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
     t0 = time.perf_counter()
-    cfg = ECMConfig(method=args.method)
+    cfg, fit_kw = _fit_settings(args, item, model)
+    start.update(fit_kw)
     track_args = argparse.Namespace(no_velocity=False)
     _, shape = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, track_args, True, args.frames)
     shape.save(args.out)
