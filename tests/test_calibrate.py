@@ -100,15 +100,15 @@ def test_calibration_moves_a_scaled_hand_towards_the_truth():
 
 def test_occupancy_calibration_meets_the_issue_targets_on_three_frames():
     """The default data term: from the true poses of 3 frames, every length within 2 mm and radius within 1 mm
-    (measured 0.56 / 0.31 mm worst, from 5.9 / 1.4 mm; the mixture above ends 5.6 / 1.0 mm worst)."""
+    (measured 0.43 / 0.28 mm worst, from 5.9 / 1.4 mm; the mixture above ends 5.6 / 1.0 mm worst)."""
     true = _scaled_hand(2)
     model = HandModel.from_shape(true)
     poses = random_motion(model, 6, seed=4)
     points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003))
-    config = CalibrationConfig(frames=3, occupancy_iters=25)
+    config = CalibrationConfig(frames=3, occupancy_iters=40)
     shape, info = calibrate_shape(HandModel(), points, mask, poses=poses, config=config)
     assert info.rounds == 0 and info.objective == [] and len(info.occupancy) == 2
-    assert info.occupancy[1] < 0.8 * info.occupancy[0]  # 0.119 from 0.176
+    assert info.occupancy[1] < 0.8 * info.occupancy[0]  # 0.177 from 0.260
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err = (est - ref).abs()
     assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
@@ -136,7 +136,7 @@ def test_calibration_recovers_a_randomly_scaled_hand(scene):
     assert info.frames.shape == (10,)
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err, err0 = (est - ref).abs(), (start - ref).abs()
-    # the issue's targets: lengths within 2 mm, radii within 1 mm (measured 0.43 / 0.33 mm worst, 0.22 / 0.18 mm
+    # the issue's targets: lengths within 2 mm, radii within 1 mm (measured 0.38 / 0.31 mm worst, 0.20 / 0.16 mm
     # mean, from 6.2 / 1.5 mm worst at the start; the mixture data term ended 3.4 mm worst in the lengths)
     assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
     assert float(err[:15].mean()) < 0.2 * float(err0[:15].mean())

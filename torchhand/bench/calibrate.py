@@ -4,9 +4,11 @@ Workload (issue 13): ``hands`` hands, each the default hand with every segment l
 factor, uniform in ``[1 - spread, 1 + spread]`` (CPU generator seeded with ``seed + i``); a random motion of
 ``motion_frames`` frames (:func:`~torchhand.hand.motions.random_motion`) as filled-solid voxels
 (:func:`~torchhand.observe.simulate.simulate_voxels`, ``voxel_size``); calibration from the default hand on
-``frames`` of them with the true poses given. Per hand: the lengths' and radii's mean and worst absolute errors
-(mm) after calibration and of the default hand, and the mean keypoint error of tracking all frames (frame 0 from
-its true pose) with the true, the calibrated and the default hand, with the ratio calibrated / true.
+``frames`` of them with the true poses given (``start="true"``; ``"tracked"``: from the poses of tracking with
+the default hand), fitted to ``data_term`` (default: the occupancy). Per hand: the lengths' and radii's mean and
+worst absolute errors (mm) after calibration and of the default hand, and the mean keypoint error of tracking all
+frames (frame 0 from its true pose) with the true, the calibrated and the default hand, with the ratio
+calibrated / true.
 
 Targets (issue 13, reported, not asserted): lengths within 2 mm, radii within 1 mm (worst over the hand's 15
 each), tracking with the calibrated hand within 1.2x of tracking with the true hand.
@@ -40,7 +42,9 @@ TARGET_TRACKING_RATIO = 1.2
 @dataclass
 class CalibrateBenchConfig(SuiteConfig):
     """Settings of the ``calibrate`` suite: ``hands`` scaled hands (seeds ``seed + i``), scale ``spread``,
-    ``motion_frames`` frames each at ``voxel_size``, calibration on ``frames`` of them fitted to ``data_term``
+    ``motion_frames`` frames each at ``voxel_size``, calibration on ``frames`` of them from ``start`` poses
+    (``"true"``: the true poses, the issue's setting; ``"tracked"``: those of tracking the sequence with the
+    default hand, what ``torchhand calibrate`` starts from) fitted to ``data_term``
     with ``rounds`` and ``shape_iters`` (the mixture rounds) and ``occupancy_iters`` (the occupancy stage)
     (:class:`~torchhand.estimate.calibrate.CalibrationConfig`)."""
 
@@ -51,6 +55,7 @@ class CalibrateBenchConfig(SuiteConfig):
     frames: int = 10
     voxel_size: float = 0.003
     data_term: str = "occupancy"
+    start: str = "true"
     rounds: int = 2
     shape_iters: int = 100
     occupancy_iters: int = 100
@@ -59,6 +64,8 @@ class CalibrateBenchConfig(SuiteConfig):
     def __post_init__(self) -> None:
         check_positive(self, ints=("hands", "motion_frames", "frames", "rounds", "shape_iters", "occupancy_iters"),
                        floats=("voxel_size",))  # fmt: skip
+        if self.start not in ("true", "tracked"):
+            raise TorchhandError(f"start: expected 'true' or 'tracked', got {self.start!r}")
         if self.data_term not in DATA_TERMS:
             raise TorchhandError(
                 f"CalibrateBenchConfig.data_term: expected one of {DATA_TERMS}, got {self.data_term!r}"
@@ -74,10 +81,12 @@ def scaled_hand(seed: int, spread: float = 0.15) -> HandShape:
     return HandShape.from_vector(v, name=f"scaled_{seed}")
 
 
-def _track_error(shape: HandShape, points, mask, poses, truth_kp, dev) -> float:
+def _track(shape: HandShape, points, mask, poses, truth_kp, dev) -> tuple[float, torch.Tensor]:
+    """The mean keypoint error (mm) of tracking every frame with ``shape`` (frame 0 from its true pose), and the
+    tracked poses ``(T, 27)``."""
     model = HandModel.from_shape(shape).to(dev)
     res = track(model, points[None], mask[None], init_pose=poses[:1])
-    return float((res.keypoints[0] - truth_kp).norm(dim=-1).mean()) * 1e3
+    return float((res.keypoints[0] - truth_kp).norm(dim=-1).mean()) * 1e3, res.pose[0]
 
 
 def run(config: CalibrateBenchConfig) -> dict:
@@ -91,17 +100,18 @@ def run(config: CalibrateBenchConfig) -> dict:
         points, mask, _ = simulate_voxels(mt, poses, SimulationConfig(voxel_size=config.voxel_size))
         cfg = CalibrationConfig(frames=config.frames, data_term=config.data_term, rounds=config.rounds,
                                 shape_iters=config.shape_iters, occupancy_iters=config.occupancy_iters)  # fmt: skip
+        with torch.no_grad():
+            truth_kp = mt.keypoints(poses)
+        e_def, tracked = _track(HandShape(), points, mask, poses, truth_kp, dev)
         t0 = time.perf_counter()
-        shape, info = calibrate_shape(HandModel().to(dev), points, mask, poses=poses, config=cfg)
+        start = poses if config.start == "true" else tracked
+        shape, info = calibrate_shape(HandModel().to(dev), points, mask, poses=start, config=cfg)
         seconds = time.perf_counter() - t0
         ref = true.to_vector()
         err = (shape.to_vector() - ref).abs() * 1e3
         err0 = (HandShape().to_vector() - ref).abs() * 1e3
-        with torch.no_grad():
-            truth_kp = mt.keypoints(poses)
-        e_true = _track_error(true, points, mask, poses, truth_kp, dev)
-        e_cal = _track_error(shape, points, mask, poses, truth_kp, dev)
-        e_def = _track_error(HandShape(), points, mask, poses, truth_kp, dev)
+        e_true, _ = _track(true, points, mask, poses, truth_kp, dev)
+        e_cal, _ = _track(shape, points, mask, poses, truth_kp, dev)
         rows.append({
             "hand": true.name, "frames": len(info.frames), "calibrate_s": seconds,
             "length_mean_mm": err[:15].mean().item(), "length_max_mm": err[:15].max().item(),
@@ -115,14 +125,16 @@ def run(config: CalibrateBenchConfig) -> dict:
         f"radius_max_mm<{TARGET_RADIUS_MM:g}": all(r["radius_max_mm"] < TARGET_RADIUS_MM for r in rows),
         f"track_ratio<{TARGET_TRACKING_RATIO:g}": all(r["track_ratio"] < TARGET_TRACKING_RATIO for r in rows),
     }
-    return {"rows": rows, "targets": targets}
+    return {"rows": rows, "targets": targets, "start": config.start, "data_term": config.data_term}
 
 
 def show(result: dict) -> None:
     cols = ["hand", "frames", "calibrate_s", "length_mean_mm", "length_max_mm", "default_length_max_mm",
             "radius_mean_mm", "radius_max_mm", "default_radius_max_mm", "track_true_mm", "track_calibrated_mm",
             "track_default_mm", "track_ratio"]  # fmt: skip
-    print_table(result["rows"], cols, title="\nshape calibration of scaled hands (true poses given)")
+    start = result.get("start", "true")
+    given = "true poses given" if start == "true" else "from the poses tracked with the default hand"
+    print_table(result["rows"], cols, title=f"\nshape calibration of scaled hands ({given})")
     print_targets(result["targets"], "targets (issue 13)")
 
 

@@ -34,9 +34,9 @@ true lengths, and it trades neighbouring phalanges' lengths off (one longer, the
 hand (0.84-0.86x). ``"both"`` runs the mixture rounds, then the occupancy from their result: the mixture's
 trade-offs are a poor start (one hand ended 3.8 mm off).
 
-In both, the shape is parametrised in millimetres, the poses in millimetres and 10 mrad, so that L-BFGS sees like
-scales; sizes stay at least ``min_size``. After the fit, one pose ECM with the calibrated hand gives the frames'
-final poses (:class:`CalibrationInfo`).
+In both, the shape is parametrised in millimetres, the poses in millimetres and 10 mrad (the mixture) or 30 mrad
+(the occupancy, :data:`OCCUPANCY_ANGLE_UNIT`), so that L-BFGS sees like scales; sizes stay at least ``min_size``.
+After the fit, one pose ECM with the calibrated hand gives the frames' final poses (:class:`CalibrationInfo`).
 
 The prior ``N(s0, L^-1)`` is the mean and covariance of :func:`~torchhand.hand.anthropometry.sample_shape_vectors`
 draws (published adult hand lengths, breadths, bone proportions and finger breadths), each entry's standard
@@ -76,6 +76,11 @@ __all__ = [
 
 #: the shape entries that are sizes (lengths and radii, and the palm radius): kept at least ``min_size`` metres
 _SIZES = [*range(30), 51]
+#: the occupancy stage's angle unit (radians per L-BFGS unit; shape and palm position in millimetres). It sets
+#: L-BFGS's first steps: on a hand whose middle phalanx the poses tracked with the default hand left 4.8 mm too
+#: long (and the distal one 5.0 mm too short), 100 iterations ended 0.42 mm off with 30 mrad, 4.8-5.0 mm off with
+#: 10 mrad (the mixture step's unit) and 3 mrad, 0.64 mm off with 100 mrad
+OCCUPANCY_ANGLE_UNIT = 0.03
 #: what :func:`calibrate_shape` fits the shape to (``CalibrationConfig.data_term``)
 DATA_TERMS = ("occupancy", "mixture", "both")
 #: the thumb's orientation (radians; the other entries are metres)
@@ -113,7 +118,9 @@ class CalibrationConfig:
             cylinders is predicted occupied with probability ``sigmoid(-d / occupancy_softness)``.
         occupancy_band: empty cells within this many cells (Chebyshev distance) of an occupied one are used.
         occupancy_cylinders: each cell's distance is to its this many nearest cylinders (chosen once, at the
-            start of the stage; the union's distance is their minimum).
+            start of the stage; the union's distance is their minimum). A band of 1 with 3 cylinders (the
+            defaults) took half the time per iteration of 2 with 4 and ended as close (0.51 against 0.52 mm worst
+            length after 300 iterations on a hand started from tracked poses).
         voxel_size: the grid's spacing for the occupancy stage (metres); ``None``: ``ecm.voxel_size`` when it is a
             number, else estimated from the voxels (:func:`~torchhand.estimate.ecm.estimate_voxel_size`, the
             median over the K frames).
@@ -133,8 +140,8 @@ class CalibrationConfig:
     ecm: ECMConfig = field(default_factory=ECMConfig)
     occupancy_iters: int = 100
     occupancy_softness: float = 1e-3
-    occupancy_band: int = 2
-    occupancy_cylinders: int = 4
+    occupancy_band: int = 1
+    occupancy_cylinders: int = 3
     voxel_size: float | None = None
 
     def __post_init__(self):
@@ -493,7 +500,7 @@ def calibrate_shape(
     occupancy: list[float] = []
     if config.data_term != "mixture":
         pose, occupancy, converged = _occupancy_stage(
-            hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo, scale
+            hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo
         )
     with torch.no_grad():
         pose, log_w, info = ecm(hand, pts, msk, pose, log_weights=log_w, config=ecm_config)
@@ -513,7 +520,7 @@ class _Cylinders(torch.nn.Module):
         return self.hand.cylinders(pose)
 
 
-def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo, scale):
+def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo):
     """The final stage: L-BFGS on the free shape entries and the K poses, minimising the grid cells' binary
     cross-entropy against the cylinders' soft occupancy plus the prior (per cell). Updates ``hand.shape_vector``
     in place; returns the clamped poses, the objective ``[before, after]`` and whether L-BFGS's last step moved
@@ -534,6 +541,9 @@ def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_
         start, end, radius, _ = wrapper(p0)
         near = _nearest_cylinders(cells, start, end, radius, config.occupancy_cylinders)
     n = len(free_idx)
+    # the shape in millimetres, the palm's position in millimetres, angles in units of OCCUPANCY_ANGLE_UNIT
+    scale = torch.full((NUM_PARAMS,), OCCUPANCY_ANGLE_UNIT, dtype=dt, device=dev)
+    scale[PALM_T] = 1e-3
 
     def unpack(u):
         vector = torch.maximum(v0.index_add(0, free_idx, 1e-3 * u[:n]), lo)
