@@ -58,7 +58,7 @@ class CalibrateBenchConfig(SuiteConfig):
     start: str = "true"
     rounds: int = 2
     shape_iters: int = 100
-    occupancy_iters: int = 100
+    occupancy_iters: int = 300
     QUICK: ClassVar[dict] = {"hands": 1, "motion_frames": 20}
 
     def __post_init__(self) -> None:

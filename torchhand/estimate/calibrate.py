@@ -113,7 +113,10 @@ class CalibrationConfig:
             filled solids the positions trade off against the lengths, e.g. the thumb's base against its
             metacarpal inside the palm's voxels, and the fit finds higher likelihoods at wrong shapes).
         ecm: the pose steps' settings (default ``ECMConfig()``).
-        occupancy_iters: L-BFGS iterations of the occupancy stage on the shape and the K poses.
+        occupancy_iters: L-BFGS iterations of the occupancy stage on the shape and the K poses. From poses tracked
+            with the default hand, two of eight scaled hands started with a phalanx trade-off (one phalanx's length
+            4-8 mm too long, the next one's as much too short, the joint angles compensating): 100 iterations left
+            them 4.1 and 8.1 mm off, 300 0.42 and 0.52 mm (from the true poses 100 were enough).
         occupancy_softness: the occupancy's logistic scale (metres): a cell at signed distance ``d`` from the
             cylinders is predicted occupied with probability ``sigmoid(-d / occupancy_softness)``.
         occupancy_band: empty cells within this many cells (Chebyshev distance) of an occupied one are used.
@@ -138,7 +141,7 @@ class CalibrationConfig:
     min_size: float = 1e-3
     free: str = "sizes"
     ecm: ECMConfig = field(default_factory=ECMConfig)
-    occupancy_iters: int = 100
+    occupancy_iters: int = 300
     occupancy_softness: float = 1e-3
     occupancy_band: int = 1
     occupancy_cylinders: int = 3
