@@ -85,7 +85,12 @@ def _run_model(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------------------------- simulate
 def _add_simulate(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--motion", choices=["wave", "random", "open", "fist", "pinch", "point"], default="wave")
+    src.add_argument(
+        "--motion",
+        choices=["wave", "random", "fist-closing", "open", "fist", "pinch", "point"],
+        default="wave",
+        help="fist-closing: open to fist in 2/3 of the frames, then held",
+    )
     src.add_argument("--poses", metavar="POSES.npy", help="a (T, 27) array of poses")
     p.add_argument("--frames", type=int, default=50, help="number of frames (ignored with --poses; the wave: >= 5)")
     p.add_argument("--seed", type=int, default=0)
@@ -163,6 +168,8 @@ def _load_poses(args, model):
         return motions.wave(model, args.frames)
     if args.motion == "random":
         return motions.random_motion(model, args.frames, seed=args.seed)
+    if args.motion == "fist-closing":
+        return motions.fist_closing(model, args.frames, max(2, round(2 * args.frames / 3)))
     return motions.static(model, args.motion, args.frames)
 
 

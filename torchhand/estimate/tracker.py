@@ -131,7 +131,9 @@ def track(
         camera_centers: ``(C, 3)`` or ``(S, C, 3)``, the centres of the cameras that carved the voxels (visual
             hulls): each frame is fitted hull-aware (:func:`~torchhand.estimate.hull.fit_hull` with ``hull``), the
             voxels that the start pose's own visual hull holds outside its solid (the phantom volume between
-            curled fingers) left out. For filled solids it changes little; leave it None for them.
+            curled fingers) left out. For filled solids it changes little; leave it None for them. The health
+            score and a re-initialisation (``recover``) then see the voxels the fit explained (without the
+            phantoms), so that both candidates of a lost frame are scored on the same voxels.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
@@ -190,18 +192,22 @@ def track(
         if velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
         pts_t, mask_t = points[:, t] - offset[:, None], mask[:, t]
+        fit_mask = mask_t  # the voxels the fit explains: hull-aware, without the phantoms
         if camera_centers is None:
             new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
         else:
-            new_pose, new_lw, info, _ = fit_hull(model, pts_t, mask_t, start, camera_centers, log_weights, config, hull)
+            new_pose, new_lw, info, phantom = fit_hull(
+                model, pts_t, mask_t, start, camera_centers, log_weights, config, hull
+            )
+            fit_mask = mask_t & ~phantom
         # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
         skip = info.empty | info.sparse
         n_valid = mask_t.sum(-1)
-        h = monitor.check(pts_t, mask_t, new_pose, ~skip)
+        h = monitor.check(pts_t, fit_mask, new_pose, ~skip)
         reinit = torch.zeros_like(skip)
         if recover and bool(h.lost.any()):
             new_pose, new_lw, info, h, reinit = _recover(
-                model, pts_t, mask_t, start, new_pose, new_lw, info, h, monitor, n_valid, ~skip, init_config
+                model, pts_t, fit_mask, start, new_pose, new_lw, info, h, monitor, n_valid, ~skip, init_config
             )
         monitor.update(h, ~skip & ~h.lost)
         new_pose = torch.where(skip[:, None], pose, new_pose)
