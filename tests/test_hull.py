@@ -177,3 +177,15 @@ def test_stop_on_step_converges_closer_on_solids(fist_hull):
     e_low = mean_keypoint_error(low.keypoints[0], kp).mean()
     assert e_low < e_base, (e_low, e_base)
     assert bool((low.iterations >= 1).all())
+
+
+def test_hull_aware_recovery_makes_no_false_reinitialisation(fist_hull):
+    """Health and recovery score the hull-aware fit on the voxels it explained: on a clean fist nothing is judged
+    lost, and recovery on changes nothing."""
+    model, poses, cams, points, mask, *_ = fist_hull
+    centers = cams.centers().to(points.dtype)
+    kw = {"init_pose": poses[:1], "camera_centers": centers, "config": ECMConfig.low_lag()}
+    on = track(model, points[None], mask[None], recover=True, **kw)
+    off = track(model, points[None], mask[None], **kw)
+    assert not bool(on.reinitialized.any()) and bool((on.health >= 0).all())
+    assert torch.equal(on.pose, off.pose)
