@@ -29,10 +29,15 @@ for the mixture.
 
 The mixture of Gaussians is not the filled cylinders: its likelihood is highest a millimetre or more away from the
 true lengths, and it trades neighbouring phalanges' lengths off (one longer, the next shorter). On the
-``calibrate`` bench suite (3 hands) it ends 3.8-5.3 mm off in the worst length and tracking with its shape is
-2.0-2.5x worse than with the true one, where the occupancy ends 0.46-0.53 mm off and tracks as well as the true
-hand (0.84-0.86x). ``"both"`` runs the mixture rounds, then the occupancy from their result: the mixture's
-trade-offs are a poor start (one hand ended 3.8 mm off).
+``calibrate`` bench suite (3 hands, true poses given) it ended 3.8-5.3 mm off in the worst length and tracking
+with its shape was 2.0-2.5x worse than with the true one; the occupancy ends 0.43-0.45 mm off (radii 0.27-0.31
+mm) and tracks slightly better than the true hand (0.85-0.87x: the tracker's mixture has its own bias). From
+the poses tracked with the default hand, 8 more hands: 0.41-0.56 mm, radii 0.25-0.39 mm, 0.87-0.92x. ``"both"``
+runs the mixture rounds, then the occupancy from their result: the mixture's trade-offs are a poor start (with
+100 iterations one of 3 hands ended 3.8 mm off). On a visual hull both data terms fit the hull's bulk: on the
+8-camera hull of the realistic hand (:mod:`torchhand.observe.realistic`, the wave) tracking with the calibrated
+hand was 5.8 mm (occupancy) and 5.5 mm (mixture) mean off against 2.95 mm with the default hand (radii 2.4-2.8
+mm thicker, the palm 8 mm); on its filled voxels 3.9 and 4.0 mm against 6.6 mm.
 
 In both, the shape is parametrised in millimetres, the poses in millimetres and 10 mrad (the mixture) or 30 mrad
 (the occupancy, :data:`OCCUPANCY_ANGLE_UNIT`), so that L-BFGS sees like scales; sizes stay at least ``min_size``.
@@ -369,7 +374,8 @@ def calibrate_shape(
     config: CalibrationConfig | None = None,
     shape: HandShape | None = None,
 ) -> tuple[HandShape, CalibrationInfo]:
-    """Estimate the hand's shape (all 52 entries of the shape vector) jointly with the poses of K frames.
+    """Estimate the hand's shape (the entries ``config.free`` names) jointly with the poses of K frames, fitted to
+    ``config.data_term`` (by default the voxel grid's occupancy; see the module's docstring).
 
     Args:
         model: the hand to start from (its :meth:`~HandModel.hand_shape`, or ``shape``), its side, dtype and
