@@ -70,7 +70,8 @@ def test_simulate_carve_track_round_trip(tmp_path, capsys):
 
 
 def test_track_hull_aware_and_low_lag(tmp_path, capsys):
-    """track --hull-aware (the file's cameras) --low-lag on a carved hull: recorded in the result's attributes."""
+    """track --hull-aware (the file's cameras) --low-lag --digit-restarts on a carved hull: recorded in the result's
+    attributes."""
     import torch
 
     from torchhand.data import read_result, read_sequence
@@ -81,9 +82,9 @@ def test_track_hull_aware_and_low_lag(tmp_path, capsys):
     args = ["simulate", "--motion", "fist", "--frames", "2", "--voxel-size", "0.005", "--cameras", "6"]
     assert main([*args, "--resolution", "96", "--voxels", "hull", "--out", str(seq)]) == 0
     res = tmp_path / "res.h5"
-    assert main(["track", str(seq), "--out", str(res), "--hull-aware", "--low-lag"]) == 0
+    assert main(["track", str(seq), "--out", str(res), "--hull-aware", "--low-lag", "--digit-restarts"]) == 0
     r = read_result(res)
-    assert r["attrs"]["hull_aware"] == 1 and r["attrs"]["low_lag"] == 1
+    assert r["attrs"]["hull_aware"] == 1 and r["attrs"]["low_lag"] == 1 and r["attrs"]["digit_restarts"] == 1
     err = mean_keypoint_error(r["keypoints"], read_sequence(seq).keypoints) * 1e3
     assert bool(torch.isfinite(err).all()) and float(err.mean()) < 10.0
     capsys.readouterr()

@@ -133,8 +133,8 @@ def test_results_independent_of_batching(single, data, tmp_path, one_thread):
 
 
 def test_hull_aware_eval_batches_rigs_of_different_sizes(model32, tmp_path, one_thread, capsys):
-    """--hull-aware --low-lag on two hull sequences of 3 and 4 cameras: one batch (the 3-camera rig padded by a
-    repeated camera) gives the results of one sequence per batch; the settings record both flags."""
+    """--hull-aware --low-lag --digit-restarts on two hull sequences of 3 and 4 cameras: one batch (the 3-camera
+    rig padded by a repeated camera) gives the results of one sequence per batch; the settings record the flags."""
     d = tmp_path / "hulls"
     d.mkdir()
     fist = motions.fist_closing(model32, frames=3, closing=3)
@@ -144,11 +144,13 @@ def test_hull_aware_eval_batches_rigs_of_different_sizes(model32, tmp_path, one_
     reports = []
     for batch in ("2", "1"):
         out = tmp_path / f"report_{batch}"
-        argv = ["eval", str(d), "--out", str(out), "--hull-aware", "--low-lag", "--batch-size", batch, "--no-plots"]
+        argv = ["eval", str(d), "--out", str(out), "--hull-aware", "--low-lag", "--digit-restarts", "--batch-size",
+                batch, "--no-plots"]  # fmt: skip
         assert main(argv) == 0
         reports.append((out, json.loads((out / "report.json").read_text())))
     (out2, r2), (out1, r1) = reports
     assert r2["settings"]["hull_aware"] is True and r2["settings"]["low_lag"] is True
+    assert r2["settings"]["digit_restarts"] is True
     for a, b in zip(r2["sequences"], r1["sequences"], strict=True):
         ra, rb = read_result(out2 / a["result"]), read_result(out1 / b["result"])
         torch.testing.assert_close(ra["keypoints"], rb["keypoints"], rtol=1.2e-7, atol=1e-7)

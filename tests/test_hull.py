@@ -8,11 +8,11 @@ import torch
 from torchhand.errors import ShapeError
 from torchhand.estimate.ecm import ECMConfig, ecm
 from torchhand.estimate.hull import HullConfig, fit_hull, hull_phantoms
-from torchhand.estimate.tracker import track
+from torchhand.estimate.tracker import digit_hypotheses, track
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
-from torchhand.layout import PALM_T
+from torchhand.layout import DIGITS, PALM_T
 from torchhand.observe.cameras import default_rig
 from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
 
@@ -189,3 +189,35 @@ def test_hull_aware_recovery_makes_no_false_reinitialisation(fist_hull):
     off = track(model, points[None], mask[None], **kw)
     assert not bool(on.reinitialized.any()) and bool((on.health >= 0).all())
     assert torch.equal(on.pose, off.pose)
+
+
+def test_digit_hypotheses():
+    model = HandModel()
+    start = motions.static(model, "fist", 2)
+    h = digit_hypotheses(model, start)
+    assert h.shape == (2, 6, 27) and torch.equal(h[:, 0], start)
+    rest = model.rest_pose(1)[0]
+    for i, d in enumerate(DIGITS, 1):
+        j = motions.DIGIT_JOINTS[d]
+        assert torch.equal(h[:, i, j], rest[j].expand(2, -1))
+        others = [k for k in range(27) if k not in j]
+        assert torch.equal(h[:, i, others], start[:, others])
+
+
+def test_digit_restarts_free_a_stuck_finger():
+    """Started with the index curled into the palm while the true index is straight, the tracker keeps it curled
+    (its voxels go to the outlier component); with digit restarts the index is reset and found."""
+    model = HandModel()
+    truth = motions.static(model, "open", 3)
+    points, mask, _ = simulate_voxels(model, truth, SimulationConfig(voxel_size=0.005))
+    start = truth[:1].clone()
+    index = motions.DIGIT_JOINTS["index"]
+    start[:, index] = motions.named_pose(model, "fist")[index]
+    kp = model.keypoints(truth)
+    plain = track(model, points[None], mask[None], init_pose=start)
+    restarted = track(model, points[None], mask[None], init_pose=start, digit_restarts=True)
+    e_plain = mean_keypoint_error(plain.keypoints[0], kp)
+    e_restart = mean_keypoint_error(restarted.keypoints[0], kp)
+    assert float(e_plain[-1]) > 0.01  # stuck: more than 1 cm mean
+    assert float(e_restart.max()) < 0.002, e_restart
+    assert bool((restarted.iterations > plain.iterations).all())  # six fits per frame

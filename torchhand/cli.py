@@ -306,22 +306,23 @@ def _add_track(p: argparse.ArgumentParser) -> None:
 
 
 def _fit_settings(args: argparse.Namespace, item, model, outliers: bool = True) -> tuple:
-    """The ECM settings and the extra ``track`` keywords of ``--low-lag`` and ``--hull-aware`` (the camera centres
-    of the file ``item`` holds)."""
+    """The ECM settings and the extra ``track`` keywords of ``--low-lag``, ``--digit-restarts`` and ``--hull-aware``
+    (the camera centres of the file ``item`` holds)."""
     from torchhand.estimate import ECMConfig
 
     make = ECMConfig.low_lag if args.low_lag else ECMConfig
     cfg = make(method=args.method, outliers=outliers)
+    kw = {"digit_restarts": True} if args.digit_restarts else {}
     if not args.hull_aware:
-        return cfg, {}
+        return cfg, kw
     if not outliers:
         raise TorchhandError("--hull-aware: needs the outlier component (drop --no-outliers)")
     T_cw = item.sequence.cameras_T_cam_world.to(device=model.device, dtype=model.dtype)
-    return cfg, {"camera_centers": -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]}
+    return cfg, {**kw, "camera_centers": -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]}
 
 
 def _add_fit_flags(p: argparse.ArgumentParser) -> None:
-    """``--hull-aware`` and ``--low-lag`` of the commands that track files (track, eval)."""
+    """``--hull-aware``, ``--low-lag`` and ``--digit-restarts`` of the commands that track files."""
     p.add_argument(
         "--hull-aware",
         action="store_true",
@@ -329,6 +330,11 @@ def _add_fit_flags(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--low-lag", action="store_true", help="stop each frame's EM on the pose step alone (ECMConfig.low_lag)"
+    )
+    p.add_argument(
+        "--digit-restarts",
+        action="store_true",
+        help="fit each frame also with each digit reset to rest, keep the best (6x the work; frees stuck digits)",
     )
 
 
@@ -366,7 +372,11 @@ def _run_track(args: argparse.Namespace) -> int:
     start.update(fit_kw)
     t0 = time.perf_counter()
     recover = not args.no_recover
-    extra = {"hull_aware": int(args.hull_aware), "low_lag": int(args.low_lag)}
+    extra = {
+        "hull_aware": int(args.hull_aware),
+        "low_lag": int(args.low_lag),
+        "digit_restarts": int(args.digit_restarts),
+    }
     if getattr(args, "calibrate", False):
         model, _ = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, args, recover)
         extra["calibrated"] = 1
@@ -513,6 +523,7 @@ def _run_eval(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         voxel_size=args.voxel_size, hand=args.hand, side=args.side, override_hand=args.override_hand,
         plots=not args.no_plots, resume=args.resume, hull_aware=args.hull_aware, low_lag=args.low_lag,
+        digit_restarts=args.digit_restarts,
     )  # fmt: skip
     report = evaluate(cfg)
     if report is None:  # a torchrun process other than rank 0

@@ -12,12 +12,20 @@ from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
-from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull
+from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull, hull_phantoms
 from torchhand.estimate.initialize import InitConfig, initialize
 from torchhand.hand.model import HandModel
-from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
+from torchhand.hand.motions import DIGIT_JOINTS
+from torchhand.layout import DIGITS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
 
-__all__ = ["TrackResult", "track", "predict_constant_velocity", "sequence_offset", "sequence_voxel_size"]
+__all__ = [
+    "TrackResult",
+    "track",
+    "predict_constant_velocity",
+    "digit_hypotheses",
+    "sequence_offset",
+    "sequence_voxel_size",
+]
 
 
 @dataclass
@@ -55,6 +63,39 @@ def predict_constant_velocity(model: HandModel, prev: torch.Tensor, prev2: torch
     R1, R2 = so3.exp(prev[:, PALM_R]), so3.exp(prev2[:, PALM_R])
     pred[:, PALM_R] = so3.log(R1 @ R2.transpose(-1, -2) @ R1)
     return model.clamp(pred)
+
+
+def digit_hypotheses(model: HandModel, start: torch.Tensor) -> torch.Tensor:
+    """The starts of a frame with digit restarts: ``start (S, 27)`` itself, then ``start`` with one digit's joints
+    (thumb, index, middle, ring, little) reset to the rest pose: ``(S, 6, 27)``."""
+    rest = model.rest_pose(1).to(start)
+    hyps = [start]
+    for d in DIGITS:
+        h = start.clone()
+        h[:, DIGIT_JOINTS[d]] = rest[:, DIGIT_JOINTS[d]]
+        hyps.append(h)
+    return torch.stack(hyps, 1)
+
+
+def _fit_restarts(model, pts, mask, start, log_weights, config, phantom):
+    """ECM from :func:`digit_hypotheses` of ``start`` on ``mask & ~phantom`` (``phantom`` None: all voxels); per
+    sequence the fit of the highest log-likelihood (all on the same voxels). Returns pose, log weights, info and
+    the index ``(S,)`` of the chosen hypothesis (0: the start)."""
+    hyps = digit_hypotheses(model, start)  # (S, H, 27)
+    S, H = hyps.shape[:2]
+    fit_mask = mask if phantom is None else mask & ~phantom
+    rep = lambda t: t.repeat_interleave(H, 0)  # noqa: E731
+    cfg = config
+    if isinstance(config.voxel_size, torch.Tensor) and config.voxel_size.dim() == 1:
+        cfg = dataclasses.replace(config, voxel_size=rep(config.voxel_size))
+    lw = None if log_weights is None else rep(log_weights)
+    pose, lw, info = ecm(model, rep(pts), rep(fit_mask), hyps.reshape(S * H, -1), lw, cfg)
+    score = torch.where(info.empty | info.sparse, torch.zeros_like(info.loglik), info.loglik).reshape(S, H)
+    best = score.argmax(1)
+    pick = torch.arange(S, device=best.device) * H + best
+    fields = {f.name: getattr(info, f.name)[pick] for f in dataclasses.fields(info)}
+    fields["iterations"] = info.iterations.reshape(S, H).sum(1)
+    return pose[pick], lw[pick], type(info)(**fields), best
 
 
 def _first_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -108,6 +149,7 @@ def track(
     health: HealthConfig | None = None,
     camera_centers: torch.Tensor | None = None,
     hull: HullConfig | None = None,
+    digit_restarts: bool = False,
 ) -> TrackResult:
     """Track S sequences of T voxel frames together.
 
@@ -134,6 +176,12 @@ def track(
             curled fingers) left out. For filled solids it changes little; leave it None for them. The health
             score and a re-initialisation (``recover``) then see the voxels the fit explained (without the
             phantoms), so that both candidates of a lost frame are scored on the same voxels.
+        digit_restarts: fit every frame from six starts, the motion prediction and the prediction with one digit
+            reset to the rest pose (:func:`digit_hypotheses`), batched, and keep the fit of the highest
+            log-likelihood: a digit caught in a wrong basin (a thumb left folded in a hull's bulk over the palm
+            after it straightened) is restarted. Six times the ECM work per frame. With ``camera_centers`` the
+            phantoms are those of the prediction for all six (``hull.passes`` is not used), so that the fits are
+            scored on the same voxels. After a restart is chosen, the next frame starts without a velocity.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
@@ -193,7 +241,19 @@ def track(
             start = predict_constant_velocity(model, pose, prev2)
         pts_t, mask_t = points[:, t] - offset[:, None], mask[:, t]
         fit_mask = mask_t  # the voxels the fit explains: hull-aware, without the phantoms
-        if camera_centers is None:
+        restarted = None
+        if digit_restarts:
+            phantom = None
+            if camera_centers is not None:
+                h_cfg = hull or HullConfig()
+                margin = h_cfg.solid_margin if h_cfg.solid_margin is not None else config.voxel_size
+                phantom = hull_phantoms(
+                    model, start, pts_t, mask_t, camera_centers, h_cfg.hull_margin, margin, h_cfg.chunk
+                )
+                fit_mask = mask_t & ~phantom
+            new_pose, new_lw, info, chosen = _fit_restarts(model, pts_t, mask_t, start, log_weights, config, phantom)
+            restarted = chosen > 0
+        elif camera_centers is None:
             new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
         else:
             new_pose, new_lw, info, phantom = fit_hull(
@@ -216,6 +276,8 @@ def track(
         prev2, pose, log_weights = pose, new_pose, new_lw
         if recover and bool(reinit.any()):
             prev2 = torch.where(reinit[:, None], pose, prev2)  # no velocity across a re-initialisation
+        if restarted is not None:
+            prev2 = torch.where((restarted & ~skip)[:, None], pose, prev2)  # nor across a digit restart
         out["pose"].append(pose)
         out["loglik"].append(info.loglik)
         out["iterations"].append(info.iterations)

@@ -109,6 +109,7 @@ class EvalConfig:
         hull_aware: the voxels are visual hulls: track hull-aware with each file's camera centres
             (:mod:`torchhand.estimate.hull`; sequences with fewer cameras than their batch's most repeat one).
         low_lag: track with ``ECMConfig.low_lag()`` (EM stops on the pose step alone).
+        digit_restarts: track with digit restarts (:func:`torchhand.estimate.track` ``digit_restarts``).
     """
 
     inputs: list[str] = field(default_factory=list)
@@ -130,6 +131,7 @@ class EvalConfig:
     resume: bool = False
     hull_aware: bool = False
     low_lag: bool = False
+    digit_restarts: bool = False
 
     def __post_init__(self):
         if self.init not in ("pose", "keypoints", "auto", None):
@@ -207,6 +209,7 @@ def result_settings(config: EvalConfig) -> dict[str, object]:
         "override_hand": bool(config.override_hand),
         "hull_aware": bool(config.hull_aware),
         "low_lag": bool(config.low_lag),
+        "digit_restarts": bool(config.digit_restarts),
         "device": torch.device(config.device).type,
         "torchhand": __version__,
     }
@@ -231,7 +234,10 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     t0 = time.perf_counter()
-    res = track(model, points, mask, config=ecm_config, velocity=config.velocity, recover=config.recover, **start)
+    res = track(
+        model, points, mask, config=ecm_config, velocity=config.velocity, recover=config.recover,
+        digit_restarts=config.digit_restarts, **start,
+    )  # fmt: skip
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     seconds = time.perf_counter() - t0
