@@ -18,8 +18,9 @@ Per data set, the fits (mean / worst keypoint error over the frames, mm; EM iter
   report, optimistic by up to 2 mm on the realistic hand);
 - ``today``: :func:`~torchhand.estimate.tracker.track` with the default ``ECMConfig()``, frame 0 from its true pose;
 - ``low-lag``: with ``ECMConfig.low_lag()`` (EM stops on the pose step alone);
-- ``hull-aware`` (hulls only): with the cameras' centres (:mod:`torchhand.estimate.hull`), and ``hull-aware +
-  low-lag``;
+- ``restarts``: with ``digit_restarts=True`` (each frame also fitted with each digit reset to rest);
+- ``hull-aware`` (hulls only): with the cameras' centres (:mod:`torchhand.estimate.hull`), ``hull-aware +
+  low-lag`` and ``hull-aware + low-lag + restarts``;
 - on the realistic hand, each with the default hand (``default``), the hand calibrated from the sequence
   (``calibrated``: tracked with the default hand, then :func:`~torchhand.estimate.calibrate.calibrate_shape` on
   10 of the tracked frames, as ``torchhand track --calibrate`` does) and the true skeleton's hand (``true``).
@@ -108,10 +109,13 @@ def _fits(data: str, hand: str, model: HandModel, truth_model: HandModel, poses,
         fit, _, info = ecm(model, points, mask, poses, config=cfg)
         rows.append(_row(data, name, hand, _error_mm(model, model.keypoints(fit), kp), info.iterations,
                          time.perf_counter() - t0))  # fmt: skip
-    variants = [("today", {}), ("low-lag", {"config": ECMConfig.low_lag()})]
+    low = ECMConfig.low_lag()
+    variants = [("today", {}), ("low-lag", {"config": low}), ("restarts", {"digit_restarts": True})]
     if centers is not None:
         variants += [("hull-aware", {"camera_centers": centers}),
-                     ("hull-aware + low-lag", {"camera_centers": centers, "config": ECMConfig.low_lag()})]  # fmt: skip
+                     ("hull-aware + low-lag", {"camera_centers": centers, "config": low}),
+                     ("hull-aware + low-lag + restarts", {"camera_centers": centers, "config": low,
+                                                          "digit_restarts": True})]  # fmt: skip
     for name, kw in variants:
         t0 = time.perf_counter()
         res = track(model, points[None], mask[None], init_pose=poses[:1], **kw)
