@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -12,6 +14,7 @@ from torchhand.estimate.calibrate import (
     calibrate_shape,
     cylinder_sdf,
     occupancy_cells,
+    occupancy_cross_entropy,
     select_frames,
     shape_prior,
 )
@@ -74,7 +77,8 @@ def test_bad_inputs_raise_typed_errors(scene):
     with pytest.raises(CalibrationError, match="indices"):
         calibrate_shape(model, points, mask, poses=poses, frames=torch.tensor([0, 99]))
     for bad in ({"frames": 0}, {"data_term": "icp"}, {"occupancy_iters": 0}, {"occupancy_softness": 0.0},
-                {"occupancy_band": 0}, {"occupancy_cylinders": 1.5}, {"voxel_size": -0.003}):  # fmt: skip
+                {"occupancy_band": 0}, {"occupancy_cylinders": 1.5}, {"voxel_size": -0.003},
+                {"occupancy_outliers": 0.5}):  # fmt: skip
         with pytest.raises(ValueError, match=next(iter(bad))):
             CalibrationConfig(**bad)
     urdf_model = HandModel(urdf=HandShape().to_urdf())
@@ -98,20 +102,23 @@ def test_calibration_moves_a_scaled_hand_towards_the_truth():
     torch.testing.assert_close(est[30:51], start[30:51], rtol=0, atol=1e-7)  # float32 rounding only
 
 
-def test_occupancy_calibration_meets_the_issue_targets_on_three_frames():
+@pytest.mark.parametrize("outliers", [0.0, 0.05])
+def test_occupancy_calibration_meets_the_issue_targets_on_three_frames(outliers):
     """The default data term: from the true poses of 3 frames, every length within 2 mm and radius within 1 mm
-    (measured 0.43 / 0.28 mm worst, from 5.9 / 1.4 mm; the mixture above ends 5.6 / 1.0 mm worst)."""
+    (measured 0.43 / 0.28 mm worst, from 5.9 / 1.4 mm; the mixture above ends 5.6 / 1.0 mm worst), also with 5%
+    clutter voxels: 0.47 / 0.25 mm (without the label-noise floor, ``occupancy_outliers=0``, 0.89 mm here and
+    52 mm on 10 frames of such clutter)."""
     true = _scaled_hand(2)
     model = HandModel.from_shape(true)
     poses = random_motion(model, 6, seed=4)
-    points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003))
-    config = CalibrationConfig(frames=3, occupancy_iters=40)
+    points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003, outliers=outliers))
+    config = CalibrationConfig(frames=3, occupancy_iters=40, voxel_size=0.003)
     shape, info = calibrate_shape(HandModel(), points, mask, poses=poses, config=config)
     assert info.rounds == 0 and info.objective == [] and len(info.occupancy) == 2
     assert info.occupancy[1] < 0.8 * info.occupancy[0]  # 0.177 from 0.260
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err = (est - ref).abs()
-    assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
+    assert float(err[:15].max()) < 0.7e-3 and float(err[15:30].max()) < 0.5e-3  # the issue's: 2 and 1 mm
     torch.testing.assert_close(est[30:51], start[30:51], rtol=0, atol=1e-7)
     # the final poses fit the voxels with the calibrated hand: keypoints near the true ones
     kp_err = (HandModel.from_shape(shape).keypoints(info.poses) - model.keypoints(poses[info.frames])).norm(dim=-1)
@@ -214,6 +221,20 @@ def test_occupancy_cells_label_a_grid_around_the_voxels():
         occupancy_cells(points, mask, 0.0)
     with pytest.raises(ValueError):
         occupancy_cells(points, mask, v, band=0)
+
+
+def test_occupancy_cross_entropy_is_the_logistic_one_with_a_floor():
+    z = torch.linspace(-30, 30, 61, dtype=torch.float64)
+    occupied = torch.arange(61) % 2 == 0
+    plain = torch.nn.functional.binary_cross_entropy_with_logits(z, occupied.double(), reduction="none")
+    torch.testing.assert_close(occupancy_cross_entropy(z, occupied), plain)
+    eps = 1e-3
+    robust = occupancy_cross_entropy(z, occupied, eps)
+    p = eps + (1 - 2 * eps) * torch.sigmoid(z)
+    torch.testing.assert_close(robust, -torch.where(occupied, p.log(), (1 - p).log()))
+    assert float(robust.max()) <= -math.log(eps) + 1e-9 and float(plain.max()) > 29  # bounded against linear
+    with pytest.raises(ValueError):
+        occupancy_cross_entropy(z, occupied, 0.5)
 
 
 def test_occupancy_cells_of_filled_solids_match_the_cylinders(scene):

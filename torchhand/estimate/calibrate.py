@@ -75,6 +75,7 @@ __all__ = [
     "shape_prior",
     "occupancy_cells",
     "cylinder_sdf",
+    "occupancy_cross_entropy",
     "CalibrationError",
     "DATA_TERMS",
 ]
@@ -129,6 +130,8 @@ class CalibrationConfig:
             start of the stage; the union's distance is their minimum). A band of 1 with 3 cylinders (the
             defaults) took half the time per iteration of 2 with 4 and ended as close (0.51 against 0.52 mm worst
             length after 300 iterations on a hand started from tracked poses).
+        occupancy_outliers: the fraction ``eps`` of cells whose label may be wrong (clutter voxels, holes): the
+            predicted occupancy is ``eps + (1 - 2 eps) sigmoid(-d / softness)`` (:func:`occupancy_cross_entropy`).
         voxel_size: the grid's spacing for the occupancy stage (metres); ``None``: ``ecm.voxel_size`` when it is a
             number, else estimated from the voxels (:func:`~torchhand.estimate.ecm.estimate_voxel_size`, the
             median over the K frames).
@@ -150,6 +153,7 @@ class CalibrationConfig:
     occupancy_softness: float = 1e-3
     occupancy_band: int = 1
     occupancy_cylinders: int = 3
+    occupancy_outliers: float = 1e-3
     voxel_size: float | None = None
 
     def __post_init__(self):
@@ -170,6 +174,10 @@ class CalibrationConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"CalibrationConfig.{name}: expected a positive number, got {v!r}")
+        if not (0 <= self.occupancy_outliers < 0.5):
+            raise ValueError(
+                f"CalibrationConfig.occupancy_outliers: expected a number in [0, 0.5), got {self.occupancy_outliers!r}"
+            )
         if self.data_term not in DATA_TERMS:
             raise ValueError(f"CalibrationConfig.data_term: expected one of {DATA_TERMS}, got {self.data_term!r}")
         if self.voxel_size is not None and not (math.isfinite(self.voxel_size) and self.voxel_size > 0):
@@ -347,6 +355,29 @@ def cylinder_sdf(x: torch.Tensor, start: torch.Tensor, end: torch.Tensor, radius
     dz = (t - length / 2).abs() - length / 2
     outside = (dr.clamp(min=0).square() + dz.clamp(min=0).square()).clamp(min=1e-18).sqrt()
     return torch.maximum(dr, dz).clamp(max=0) + torch.where((dr > 0) | (dz > 0), outside, torch.zeros_like(outside))
+
+
+def occupancy_cross_entropy(logits: torch.Tensor, occupied: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
+    """Per-cell binary cross-entropy of occupancy labels under a robust soft occupancy.
+
+    A cell of logit ``z`` is predicted occupied with probability ``p = eps + (1 - 2 eps) sigmoid(z)``: a fraction
+    ``eps`` of labels may be wrong either way (clutter voxels, holes), so that no cell costs more than
+    ``-log(eps)`` (without that floor a clutter voxel centimetres away pulls the cylinders linearly in its distance).
+
+    Args:
+        logits: ``(...)`` (e.g. ``-d / softness``, ``d`` the signed distance). occupied: ``(...)`` bool labels.
+        eps: the label-noise floor, in ``[0, 0.5)``; 0 is the plain logistic cross-entropy.
+
+    Returns:
+        ``(...)`` ``-log p`` for occupied cells, ``-log(1 - p)`` for empty ones; differentiable in ``logits``.
+    """
+    if not (0 <= eps < 0.5):
+        raise ValueError(f"occupancy_cross_entropy: eps must be in [0, 0.5), got {eps!r}")
+    z = torch.where(occupied, logits, -logits)
+    log_p = torch.nn.functional.logsigmoid(z)
+    if eps > 0:
+        log_p = torch.logaddexp(log_p + math.log1p(-2 * eps), torch.full_like(log_p, math.log(eps)))
+    return -log_p
 
 
 def _nearest_cylinders(cells, start, end, radius, k: int) -> torch.Tensor:
@@ -540,8 +571,8 @@ def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_
         given = config.ecm.voxel_size
         v = float(given) if isinstance(given, int | float) else float(estimate_voxel_size(pts, msk).median())
     cells, occupied, valid = occupancy_cells(pts, msk, v, config.occupancy_band)
-    target = occupied.to(dt)
     weight = valid.to(dt)
+    eps = config.occupancy_outliers
     count = weight.sum()
     wrapper = _Cylinders(hand)
     v0 = hand.shape_vector.detach().clone()
@@ -561,9 +592,7 @@ def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_
     def objective(vector, p):
         start, end, radius, _ = torch.func.functional_call(wrapper, {"hand.shape_vector": vector}, (p,))
         d = _union_sdf(cells, start, end, radius, near)
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(
-            -d / config.occupancy_softness, target, weight=weight, reduction="sum"
-        )
+        bce = (occupancy_cross_entropy(-d / config.occupancy_softness, occupied, eps) * weight).sum()
         e = vector - prior_mean
         return (bce + 0.5 * e @ prior_prec @ e) / count
 
