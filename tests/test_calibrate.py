@@ -143,7 +143,7 @@ def test_calibration_recovers_a_randomly_scaled_hand(scene):
     assert info.frames.shape == (10,)
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err, err0 = (est - ref).abs(), (start - ref).abs()
-    # the targets: lengths within 2 mm, radii within 1 mm (measured 0.37 / 0.31 mm worst, 0.20 / 0.16 mm
+    # the targets: lengths within 2 mm, radii within 1 mm (measured 0.39 / 0.31 mm worst, 0.20 / 0.16 mm
     # mean, from 6.2 / 1.5 mm worst at the start; data_term="mixture" ends 3.3 / 0.76 mm worst)
     assert float(err[:15].max()) < 2e-3 and float(err[15:30].max()) < 1e-3
     assert float(err[:15].mean()) < 0.2 * float(err0[:15].mean())

@@ -30,7 +30,7 @@ for the mixture.
 The mixture of Gaussians is not the filled cylinders: its likelihood is highest a millimetre or more away from the
 true lengths, and it trades neighbouring phalanges' lengths off (one longer, the next shorter). On the
 ``calibrate`` bench suite (3 hands, true poses given) it ended 3.8-5.3 mm off in the worst length and tracking
-with its shape was 2.0-2.5x worse than with the true one; the occupancy ends 0.43-0.45 mm off (radii 0.27-0.31
+with its shape was 2.0-2.5x worse than with the true one; the occupancy ends 0.42-0.45 mm off (radii 0.27-0.31
 mm) and tracks slightly better than the true hand (0.85-0.87x: the tracker's mixture has its own bias). From
 the poses tracked with the default hand, 8 more hands: 0.41-0.56 mm, radii 0.25-0.39 mm, 0.87-0.92x. ``"both"``
 runs the mixture rounds, then the occupancy from their result: the mixture's trade-offs are a poor start (with
