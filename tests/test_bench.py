@@ -105,7 +105,7 @@ def tiny_run(tmp_path_factory):
                                 basin_angles=(0.0, 180.0), **common),
         "refiner": RefinerBenchConfig(batch=2, step_batch=2, mode_batch=1, rounds=1, compile_step=False, **common),
         "calibrate": CalibrateBenchConfig(hands=1, motion_frames=4, frames=2, voxel_size=0.005, rounds=1,
-                                          shape_iters=3, **common),
+                                          shape_iters=3, occupancy_iters=3, **common),
         "mismatch": MismatchBenchConfig.for_device("cpu", quick=True, timing=TINY_TIMING, out_dir=str(out)),
     }  # fmt: skip
     path = out / "all.json"

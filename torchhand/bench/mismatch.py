@@ -66,7 +66,8 @@ def converged_config(**overrides) -> ECMConfig:
 
 @dataclass
 class MismatchBenchConfig(SuiteConfig):
-    """Settings of the ``mismatch`` suite (see the module)."""
+    """Settings of the ``mismatch`` suite (see the module); ``occupancy_iters`` of the calibrations
+    (:class:`~torchhand.estimate.calibrate.CalibrationConfig`)."""
 
     cameras: tuple[int, ...] = (6, 8)
     resolution: int = 256
@@ -77,12 +78,14 @@ class MismatchBenchConfig(SuiteConfig):
     hand_seed: int = 1
     spread: float = 0.15
     calibration_frames: int = 10
+    occupancy_iters: int = 300
     QUICK: ClassVar[dict] = {"cameras": (8,), "resolution": 96, "fist_frames": 3, "fist_closing": 3,
-                             "wave_frames": 5, "calibration_frames": 3, "voxel_size": 0.006}  # fmt: skip
+                             "wave_frames": 5, "calibration_frames": 3, "voxel_size": 0.006,
+                             "occupancy_iters": 5}  # fmt: skip
 
     def __post_init__(self) -> None:
         check_positive(self, ints=("cameras", "resolution", "fist_frames", "fist_closing", "wave_frames",
-                                   "calibration_frames"), floats=("voxel_size",))  # fmt: skip
+                                   "calibration_frames", "occupancy_iters"), floats=("voxel_size",))  # fmt: skip
         if self.fist_closing > self.fist_frames:
             raise ValueError(f"fist_closing: expected at most fist_frames={self.fist_frames}, got {self.fist_closing}")
         if self.wave_frames < 5:
@@ -129,12 +132,13 @@ def _hull(silhouettes, cams, dtype, voxel_size):
     return points, mask
 
 
-def _calibrated(model: HandModel, points, mask, poses, frames: int, centers) -> tuple[HandModel, float]:
+def _calibrated(model: HandModel, points, mask, poses, frames: int, centers, iters: int) -> tuple[HandModel, float]:
     """Track with ``model``, calibrate on ``frames`` tracked frames (as ``track --calibrate``); the calibrated
     hand's model and the calibration's seconds."""
     t0 = time.perf_counter()
     first = track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=centers)
-    shape, _ = calibrate_shape(model, points, mask, poses=first.pose[0], config=CalibrationConfig(frames=frames))
+    cfg = CalibrationConfig(frames=frames, occupancy_iters=iters)
+    shape, _ = calibrate_shape(model, points, mask, poses=first.pose[0], config=cfg)
     return HandModel.from_shape(shape).to(model.device), time.perf_counter() - t0
 
 
@@ -154,7 +158,9 @@ def run(config: MismatchBenchConfig) -> dict:
     r_points, r_mask, _ = realistic.realistic_voxels(true_model, waving, vs)
     for hand, m in (("default", model), ("true", true_model)):
         rows += _fits("realistic solid", hand, m, true_model, waving, r_points, r_mask, None)
-    cal_model, seconds = _calibrated(model, r_points, r_mask, waving, config.calibration_frames, None)
+    cal_model, seconds = _calibrated(
+        model, r_points, r_mask, waving, config.calibration_frames, None, config.occupancy_iters
+    )
     calibration.append({"data": "realistic solid", "seconds": seconds})
     rows += _fits("realistic solid", "calibrated", cal_model, true_model, waving, r_points, r_mask, None)
     for C in config.cameras:
@@ -168,7 +174,9 @@ def run(config: MismatchBenchConfig) -> dict:
         data = f"realistic hull {C} cams"
         for hand, m in (("default", model), ("true", true_model)):
             rows += _fits(data, hand, m, true_model, waving, points, mask, centers)
-        cal_model, seconds = _calibrated(model, points, mask, waving, config.calibration_frames, centers)
+        cal_model, seconds = _calibrated(
+            model, points, mask, waving, config.calibration_frames, centers, config.occupancy_iters
+        )
         calibration.append({"data": data, "seconds": seconds})
         rows += _fits(data, "calibrated", cal_model, true_model, waving, points, mask, centers)
     return {"rows": rows, "calibration": calibration, "true_hand": true_shape.to_dict(),
