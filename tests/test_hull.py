@@ -29,6 +29,17 @@ def fist_hull():
     return model, poses, cams, points, mask, solid_points, solid_mask
 
 
+def _inside_solid(model, poses, points, margin):
+    s, e, r, _ = model.cylinders(poses)
+    axis = e - s
+    L = axis.norm(dim=-1)
+    u = axis / L[..., None]
+    rel = points[:, :, None] - s[:, None]
+    along = (rel * u[:, None]).sum(-1)
+    perp = (rel - along[..., None] * u[:, None]).norm(dim=-1)
+    return ((perp <= r + margin) & (along >= -margin) & (along <= L[:, None] + margin)).any(-1)
+
+
 def test_phantoms_are_the_hull_minus_the_solid(fist_hull):
     """At the true pose, a cylinder hand's own hull is the observed hull: with the cylinders grown by the carving's
     one-pixel dilation (1.8 mm at this rig's 160 px) and more, the phantoms are the hull voxels outside the solid,
@@ -39,14 +50,7 @@ def test_phantoms_are_the_hull_minus_the_solid(fist_hull):
     assert phantom.dtype == torch.bool and phantom.shape == mask.shape
     assert not bool((phantom & ~mask).any())  # padding is never a phantom
     # voxels farther than a voxel from every cylinder: the hull's excess over the solid
-    s, e, r, _ = model.cylinders(poses)
-    axis = e - s
-    L = axis.norm(dim=-1)
-    u = axis / L[..., None]
-    rel = points[:, :, None] - s[:, None]
-    along = (rel * u[:, None]).sum(-1)
-    perp = (rel - along[..., None] * u[:, None]).norm(dim=-1)
-    inside = ((perp <= r + 3e-3) & (along >= -3e-3) & (along <= L[:, None] + 3e-3)).any(-1)
+    inside = _inside_solid(model, poses, points, 3e-3)
     excess = mask & ~inside
     assert not bool((phantom & inside).any())
     share = (phantom.sum(1).float() / excess.sum(1).clamp(min=1)).min()
@@ -55,17 +59,6 @@ def test_phantoms_are_the_hull_minus_the_solid(fist_hull):
     tight = hull_phantoms(model, poses, points, mask, centers, 1e-3, 3e-3)
     assert not bool((tight & ~phantom).any())
     assert 0.4 < float(tight.sum() / phantom.sum()) < 0.95
-
-
-def _inside_solid(model, poses, points, margin):
-    s, e, r, _ = model.cylinders(poses)
-    axis = e - s
-    L = axis.norm(dim=-1)
-    u = axis / L[..., None]
-    rel = points[:, :, None] - s[:, None]
-    along = (rel * u[:, None]).sum(-1)
-    perp = (rel - along[..., None] * u[:, None]).norm(dim=-1)
-    return ((perp <= r + margin) & (along >= -margin) & (along <= L[:, None] + margin)).any(-1)
 
 
 def test_phantoms_match_the_rendered_silhouettes(fist_hull):

@@ -512,14 +512,7 @@ def calibrate_shape(
             v = torch.maximum(v0.index_add(0, free_idx, 1e-3 * u[: len(free)]), lo)
             return v, p0 + scale * u[len(free) :].reshape(p0.shape)
 
-        opt = torch.optim.LBFGS(
-            [u],
-            lr=1.0,
-            max_iter=config.shape_iters,
-            tolerance_grad=0.0,
-            tolerance_change=0.0,
-            line_search_fn="strong_wolfe",
-        )
+        opt = _lbfgs(u, config.shape_iters)
 
         def closure(u=u, unpack=unpack, lw=lw, opt=opt):
             opt.zero_grad()
@@ -560,6 +553,13 @@ class _Cylinders(torch.nn.Module):
         return self.hand.cylinders(pose)
 
 
+def _lbfgs(u: torch.Tensor, iters: int) -> torch.optim.LBFGS:
+    """L-BFGS on ``u`` for ``iters`` iterations, strong-Wolfe line search, no early stop on small changes."""
+    return torch.optim.LBFGS(
+        [u], lr=1.0, max_iter=iters, tolerance_grad=0.0, tolerance_change=0.0, line_search_fn="strong_wolfe"
+    )
+
+
 def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_idx, lo):
     """The final stage: L-BFGS on the free shape entries and the K poses, minimising the grid cells' binary
     cross-entropy against the cylinders' soft occupancy plus the prior (per cell). Updates ``hand.shape_vector``
@@ -597,14 +597,7 @@ def _occupancy_stage(hand, pts, msk, pose, config, prior_mean, prior_prec, free_
         return (bce + 0.5 * e @ prior_prec @ e) / count
 
     u = torch.zeros(n + p0.numel(), dtype=dt, device=dev, requires_grad=True)
-    opt = torch.optim.LBFGS(
-        [u],
-        lr=1.0,
-        max_iter=config.occupancy_iters,
-        tolerance_grad=0.0,
-        tolerance_change=0.0,
-        line_search_fn="strong_wolfe",
-    )
+    opt = _lbfgs(u, config.occupancy_iters)
 
     def closure():
         opt.zero_grad()
