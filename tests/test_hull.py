@@ -214,3 +214,12 @@ def test_digit_restarts_free_a_stuck_finger():
     assert float(e_plain[-1]) > 0.01  # stuck: more than 1 cm mean
     assert float(e_restart.max()) < 0.002, e_restart
     assert bool((restarted.iterations > plain.iterations).all())  # six fits per frame
+
+
+def test_digit_restarts_keep_a_good_track(fist_hull):
+    """With no digit stuck, no restart beats the start's fit by the margin: the fast fist's hull is tracked as
+    without restarts (up to the rounding of a batch of six), its velocity kept."""
+    model, poses, cams, points, mask, *_ = fist_hull
+    plain = track(model, points[None], mask[None], init_pose=poses[:1])
+    restarted = track(model, points[None], mask[None], init_pose=poses[:1], digit_restarts=True)
+    torch.testing.assert_close(restarted.keypoints, plain.keypoints, atol=2e-4, rtol=0)

@@ -23,6 +23,7 @@ __all__ = [
     "track",
     "predict_constant_velocity",
     "digit_hypotheses",
+    "RESTART_MARGIN",
     "sequence_offset",
     "sequence_voxel_size",
 ]
@@ -65,6 +66,10 @@ def predict_constant_velocity(model: HandModel, prev: torch.Tensor, prev2: torch
     return model.clamp(pred)
 
 
+#: nats per voxel by which a digit restart must beat the fit from the start to be chosen (``digit_restarts``)
+RESTART_MARGIN = 1e-4
+
+
 def digit_hypotheses(model: HandModel, start: torch.Tensor) -> torch.Tensor:
     """The starts of a frame with digit restarts: ``start (S, 27)`` itself, then ``start`` with one digit's joints
     (thumb, index, middle, ring, little) reset to the rest pose: ``(S, 6, 27)``."""
@@ -92,6 +97,10 @@ def _fit_restarts(model, pts, mask, start, log_weights, config, phantom):
     pose, lw, info = ecm(model, rep(pts), rep(fit_mask), hyps.reshape(S * H, -1), lw, cfg)
     score = torch.where(info.empty | info.sparse, torch.zeros_like(info.loglik), info.loglik).reshape(S, H)
     best = score.argmax(1)
+    # a restart must beat the start's own fit by a margin: a digit already near rest converges to the start's fit
+    # up to rounding, and a restart chosen on that would only drop the next frame's velocity
+    gain = score.gather(1, best[:, None])[:, 0] - score[:, 0]
+    best = torch.where(gain > RESTART_MARGIN * fit_mask.sum(-1).clamp(min=1), best, torch.zeros_like(best))
     pick = torch.arange(S, device=best.device) * H + best
     fields = {f.name: getattr(info, f.name)[pick] for f in dataclasses.fields(info)}
     fields["iterations"] = info.iterations.reshape(S, H).sum(1)
@@ -178,8 +187,9 @@ def track(
             phantoms), so that both candidates of a lost frame are scored on the same voxels.
         digit_restarts: fit every frame from six starts, the motion prediction and the prediction with one digit
             reset to the rest pose (:func:`digit_hypotheses`), batched, and keep the fit of the highest
-            log-likelihood: a digit caught in a wrong basin (a thumb left folded in a hull's bulk over the palm
-            after it straightened) is restarted. Six times the ECM work per frame. With ``camera_centers`` the
+            log-likelihood if it beats the start's fit by ``RESTART_MARGIN`` nats per voxel: a digit caught in
+            a wrong basin (a thumb left folded in a hull's bulk over the palm after it straightened) is
+            restarted. Six times the ECM work per frame. With ``camera_centers`` the
             phantoms are those of the prediction for all six (``hull.passes`` is not used), so that the fits are
             scored on the same voxels. After a restart is chosen, the next frame starts without a velocity.
 
