@@ -305,6 +305,24 @@ def _add_track(p: argparse.ArgumentParser) -> None:
     _add_fit_flags(p)
 
 
+def _tracking_inputs(args: argparse.Namespace, device, outliers: bool = True) -> tuple:
+    """``track`` and ``calibrate``: the sequence file loaded with the hand asked for (``--hand``, ``--side``), its
+    tracker inputs and the fit flags' settings: ``item, model, points, mask, cfg, start`` (``start``: the
+    ``track`` keywords)."""
+    from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
+
+    check_output(args.out, [args.sequence, args.hand], what="--out")
+    asked = HandSpec.load(args.hand, side=args.side or "right") if args.hand else None
+    item = load_for_tracking(
+        args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
+    )
+    model = item.hand.model().to(device)
+    points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
+    cfg, fit_kw = _fit_settings(args, item, model, outliers)
+    start.update(fit_kw)
+    return item, model, points, mask, cfg, start
+
+
 def _fit_settings(args: argparse.Namespace, item, model, outliers: bool = True) -> tuple:
     """The ECM settings and the extra ``track`` keywords of ``--low-lag``, ``--digit-restarts`` and ``--hull-aware``
     (the camera centres of the file ``item`` holds)."""
@@ -317,8 +335,10 @@ def _fit_settings(args: argparse.Namespace, item, model, outliers: bool = True) 
         return cfg, kw
     if not outliers:
         raise TorchhandError("--hull-aware: needs the outlier component (drop --no-outliers)")
-    T_cw = item.sequence.cameras_T_cam_world.to(device=model.device, dtype=model.dtype)
-    return cfg, {**kw, "camera_centers": -(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0]}
+    cameras = item.sequence.cameras
+    if cameras is None:
+        raise TorchhandError(f"--hull-aware: {item.path} has no cameras")
+    return cfg, {**kw, "camera_centers": cameras.to(device=model.device, dtype=model.dtype).centers()}
 
 
 def _add_fit_flags(p: argparse.ArgumentParser) -> None:
@@ -357,19 +377,10 @@ def _run_track(args: argparse.Namespace) -> int:
     from torchhand.data.result import write_result
     from torchhand.estimate import track
     from torchhand.eval.metrics import mean_keypoint_error
-    from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
 
     device = check_device(args.device)
     _check_voxel_size(args.voxel_size)
-    check_output(args.out, [args.sequence, args.hand], what="--out")
-    asked = HandSpec.load(args.hand, side=args.side or "right") if args.hand else None
-    item = load_for_tracking(
-        args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
-    )
-    model = item.hand.model().to(device)
-    points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
-    cfg, fit_kw = _fit_settings(args, item, model, outliers=not args.no_outliers)
-    start.update(fit_kw)
+    item, model, points, mask, cfg, start = _tracking_inputs(args, device, outliers=not args.no_outliers)
     t0 = time.perf_counter()
     recover = not args.no_recover
     extra = {
@@ -378,7 +389,8 @@ def _run_track(args: argparse.Namespace) -> int:
         "digit_restarts": int(args.digit_restarts),
     }
     if getattr(args, "calibrate", False):
-        model, _ = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, args, recover)
+        velocity = not args.no_velocity
+        model, _ = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, velocity, recover)
         extra["calibrated"] = 1
     res = track(model, points, mask, config=cfg, velocity=not args.no_velocity, progress=True, recover=recover, **start)
     dt = time.perf_counter() - t0
@@ -408,7 +420,7 @@ def _run_track(args: argparse.Namespace) -> int:
     return 0
 
 
-def _calibrated_model(model, shape, points, mask, start, cfg, args, recover: bool, frames: int = 10):
+def _calibrated_model(model, shape, points, mask, start, cfg, velocity: bool, recover: bool, frames: int = 10):
     """Track the sequence with ``model``, calibrate the hand's shape on ``frames`` of its frames from the tracked
     poses (:func:`torchhand.estimate.calibrate.calibrate_shape`, starting from ``shape``, None for a URDF hand,
     which cannot be calibrated); return the calibrated hand's model and shape."""
@@ -416,7 +428,7 @@ def _calibrated_model(model, shape, points, mask, start, cfg, args, recover: boo
     from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
     from torchhand.hand.model import HandModel
 
-    first = track(model, points, mask, config=cfg, velocity=not args.no_velocity, recover=recover, **start)
+    first = track(model, points, mask, config=cfg, velocity=velocity, recover=recover, **start)
     shape, info = calibrate_shape(
         model, points[0], mask[0], poses=first.pose[0], config=CalibrationConfig(frames=frames, ecm=cfg), shape=shape
     )
@@ -455,24 +467,13 @@ def _add_calibrate(p: argparse.ArgumentParser) -> None:
 def _run_calibrate(args: argparse.Namespace) -> int:
     import time
 
-    from torchhand.pipeline import HandSpec, load_for_tracking, stack_inputs
-
     device = check_device(args.device)
     _check_voxel_size(args.voxel_size)
     if args.frames < 1:
         raise TorchhandError(f"--frames: expected a number >= 1, got {args.frames}")
-    check_output(args.out, [args.sequence, args.hand], what="--out")
-    asked = HandSpec.load(args.hand, side=args.side or "right") if args.hand else None
-    item = load_for_tracking(
-        args.sequence, args.init, args.voxel_size, device, hand=asked, side=args.side, override_hand=args.override_hand
-    )
-    model = item.hand.model().to(device)
-    points, mask, start = stack_inputs([item], item.init, model.device, model.dtype)
+    item, model, points, mask, cfg, start = _tracking_inputs(args, device)
     t0 = time.perf_counter()
-    cfg, fit_kw = _fit_settings(args, item, model)
-    start.update(fit_kw)
-    track_args = argparse.Namespace(no_velocity=False)
-    _, shape = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, track_args, True, args.frames)
+    _, shape = _calibrated_model(model, item.hand.shape, points, mask, start, cfg, True, True, args.frames)
     shape.save(args.out)
     print(f"wrote {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0

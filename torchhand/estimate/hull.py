@@ -34,7 +34,7 @@ from torchhand.hand.model import HandModel
 from torchhand.hand.rays import ray_cylinder_hit
 from torchhand.layout import NUM_PARAMS
 
-__all__ = ["HullConfig", "hull_phantoms", "fit_hull", "camera_centers_for"]
+__all__ = ["HullConfig", "hull_phantoms", "predicted_phantoms", "fit_hull", "camera_centers_for"]
 
 
 @dataclass
@@ -153,6 +153,23 @@ def hull_phantoms(
     return phantom
 
 
+def predicted_phantoms(
+    model: HandModel,
+    pose: torch.Tensor,
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    camera_centers: torch.Tensor,
+    config: ECMConfig,
+    hull: HullConfig,
+) -> torch.Tensor:
+    """:func:`hull_phantoms` with the margins and chunk of ``hull``; its ``solid_margin=None`` is the voxel edge
+    (``config.voxel_size``, else the voxels' own spacing, :func:`~torchhand.estimate.ecm.estimate_voxel_size`)."""
+    margin = hull.solid_margin
+    if margin is None:
+        margin = config.voxel_size if config.voxel_size is not None else estimate_voxel_size(points, mask)
+    return hull_phantoms(model, pose, points, mask, camera_centers, hull.hull_margin, margin, hull.chunk)
+
+
 def fit_hull(
     model: HandModel,
     points: torch.Tensor,
@@ -181,14 +198,11 @@ def fit_hull(
     check_tensor(points, "B N 3", "points")
     check_mask(mask, points)
     check_model_dtype(model, points=points)
-    margin = hull.solid_margin
-    if margin is None:
-        margin = config.voxel_size if config.voxel_size is not None else estimate_voxel_size(points, mask)
     pose = init
     mask = mask.bool()
     iterations = 0
     for _ in range(hull.passes):
-        phantom = hull_phantoms(model, pose, points, mask, camera_centers, hull.hull_margin, margin, hull.chunk)
+        phantom = predicted_phantoms(model, pose, points, mask, camera_centers, config, hull)
         pose, log_weights, info = ecm(model, points, mask & ~phantom, pose, log_weights, config)
         iterations = iterations + info.iterations
     info.iterations = iterations

@@ -12,7 +12,7 @@ from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
-from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull, hull_phantoms
+from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull, predicted_phantoms
 from torchhand.estimate.initialize import InitConfig, initialize
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import DIGIT_JOINTS
@@ -255,11 +255,7 @@ def track(
         if digit_restarts:
             phantom = None
             if camera_centers is not None:
-                h_cfg = hull or HullConfig()
-                margin = h_cfg.solid_margin if h_cfg.solid_margin is not None else config.voxel_size
-                phantom = hull_phantoms(
-                    model, start, pts_t, mask_t, camera_centers, h_cfg.hull_margin, margin, h_cfg.chunk
-                )
+                phantom = predicted_phantoms(model, start, pts_t, mask_t, camera_centers, config, hull or HullConfig())
                 fit_mask = mask_t & ~phantom
             new_pose, new_lw, info, chosen = _fit_restarts(model, pts_t, mask_t, start, log_weights, config, phantom)
             restarted = chosen > 0

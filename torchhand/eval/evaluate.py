@@ -253,8 +253,9 @@ def _camera_centers(items: list, device, dtype) -> torch.Tensor:
     its first (a repeated camera changes no hull test)."""
     centers = []
     for it in items:
-        T_cw = it.sequence.cameras_T_cam_world.to(torch.float64)
-        centers.append(-(T_cw[:, :3, :3].transpose(-1, -2) @ T_cw[:, :3, 3:])[..., 0])
+        if it.sequence.cameras is None:
+            raise TorchhandError(f"hull_aware: {it.path} has no cameras")
+        centers.append(it.sequence.cameras.to(dtype=torch.float64).centers())
     C = max(c.shape[0] for c in centers)
     padded = [torch.cat([c, c[:1].expand(C - c.shape[0], 3)]) for c in centers]
     return torch.stack(padded).to(device=device, dtype=dtype)
