@@ -17,6 +17,9 @@ CHECKS = {
     "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
     "init": (r"worst frame ([0-9.]+) mm", 10.0),  # mm, 2 prior poses of any orientation, 5 mm voxels
     "labels": (r"keypoint label error ([0-9.e+-]+) m", 1e-5),  # m, stored keypoints against the stored hand
+    # mm, an 8-camera hull of a closing fist (160 px): hull-aware with the low-lag stop, and with digit restarts
+    "hull": (r"^hull-aware, low-lag: mean keypoint error ([0-9.]+) mm", 4.0),
+    "hull-restarts": (r"^with digit restarts: mean keypoint error ([0-9.]+) mm", 4.0),
 }
 
 
