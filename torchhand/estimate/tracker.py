@@ -82,6 +82,14 @@ def digit_hypotheses(model: HandModel, start: torch.Tensor) -> torch.Tensor:
     return torch.stack(hyps, 1)
 
 
+def _config_rows(config: ECMConfig, rows: torch.Tensor) -> ECMConfig:
+    """``config`` for the batch rows ``rows`` of the sequences: a per-sequence ``voxel_size (S,)`` indexed."""
+    vs = config.voxel_size
+    if isinstance(vs, torch.Tensor) and vs.dim() == 1:
+        return dataclasses.replace(config, voxel_size=vs[rows])
+    return config
+
+
 def _fit_restarts(model, pts, mask, start, log_weights, config, phantom):
     """ECM from :func:`digit_hypotheses` of ``start`` on ``mask & ~phantom`` (``phantom`` None: all voxels); per
     sequence the fit of the highest log-likelihood (all on the same voxels). Returns pose, log weights, info and
@@ -89,12 +97,9 @@ def _fit_restarts(model, pts, mask, start, log_weights, config, phantom):
     hyps = digit_hypotheses(model, start)  # (S, H, 27)
     S, H = hyps.shape[:2]
     fit_mask = mask if phantom is None else mask & ~phantom
-    rep = lambda t: t.repeat_interleave(H, 0)  # noqa: E731
-    cfg = config
-    if isinstance(config.voxel_size, torch.Tensor) and config.voxel_size.dim() == 1:
-        cfg = dataclasses.replace(config, voxel_size=rep(config.voxel_size))
-    lw = None if log_weights is None else rep(log_weights)
-    pose, lw, info = ecm(model, rep(pts), rep(fit_mask), hyps.reshape(S * H, -1), lw, cfg)
+    rows = torch.arange(S, device=pts.device).repeat_interleave(H)  # each sequence's row, H times
+    lw = None if log_weights is None else log_weights[rows]
+    pose, lw, info = ecm(model, pts[rows], fit_mask[rows], hyps.reshape(S * H, -1), lw, _config_rows(config, rows))
     score = torch.where(info.empty | info.sparse, torch.zeros_like(info.loglik), info.loglik).reshape(S, H)
     best = score.argmax(1)
     # a restart must beat the start's own fit by a margin: a digit already near rest converges to the start's fit
@@ -307,9 +312,7 @@ def _recover(model, pts, mask, start, pose, log_weights, info, h: FrameHealth, m
     reinit = lost.clone()
     if idx.numel() == 0:
         return pose, log_weights, info, h, reinit
-    vs = init_config.ecm.voxel_size
-    if isinstance(vs, torch.Tensor) and vs.dim() == 1:
-        init_config = dataclasses.replace(init_config, ecm=dataclasses.replace(init_config.ecm, voxel_size=vs[idx]))
+    init_config = dataclasses.replace(init_config, ecm=_config_rows(init_config.ecm, idx))
     r_pose, r_score, r_info = initialize(model, pts[idx], mask[idx], init_config, extra=start[idx, None])
     better = torch.zeros_like(lost)
     better[idx] = r_score > info.loglik[idx]
