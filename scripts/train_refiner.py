@@ -1,5 +1,5 @@
 """Train a point network to predict hand poses from voxels, refine them with torchhand.nn.HandRefiner, and compare
-with a network trained with torchhand.nn.mixture_nll alone (no labels). See torchhand/bench/train.py.
+with a network trained with torchhand.nn.mixture_nll alone (no labels). See scripts/refiner_example.py.
 
 Usage: python scripts/train_refiner.py [--out DIR] [--quick] [--threads N] [--train-samples S] [--test-samples S]
        [--epochs E] [--self-epochs E]
@@ -14,7 +14,7 @@ import argparse
 import dataclasses
 import sys
 
-from torchhand.bench.train import TrainConfig, format_table, run
+from refiner_example import TrainConfig, format_table, run
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""Small valid sequences for the tests of torchhand.data and torchhand.pipeline."""
+"""Small valid sequences for the tests of torchhand.data and torchhand.data.pipeline."""
 
 from __future__ import annotations
 

@@ -21,6 +21,7 @@ import torch
 
 from tests.sequence_helpers import one_sequence
 from torchhand.cli import main
+from torchhand.data.pipeline import simulate_sequence
 from torchhand.data.result import write_result
 from torchhand.data.sequence import write_sequence
 from torchhand.errors import TorchhandWarning
@@ -29,7 +30,6 @@ from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape
 from torchhand.observe.cameras import default_rig
 from torchhand.observe.simulate import SimulationConfig
-from torchhand.pipeline import simulate_sequence
 
 CUDA = torch.cuda.is_available()
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from torchhand.errors import DeviceError, DTypeError, ShapeError
-from torchhand.estimate.ecm import ECMConfig, ecm, estimate_voxel_size, expected_voxels
+from torchhand.estimate.em import ECMConfig, ecm, estimate_voxel_size, expected_voxels
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T

@@ -9,24 +9,23 @@ import json
 import math
 from pathlib import Path
 
+import benchmarks
 import pytest
 import torch
-
-import torchhand.bench
-from torchhand.bench import runner
-from torchhand.bench.accuracy import AccuracyBenchConfig
-from torchhand.bench.baseline import ChamferFit
-from torchhand.bench.calibrate import CalibrateBenchConfig
-from torchhand.bench.ecm import EcmBenchConfig
-from torchhand.bench.init import InitBenchConfig
-from torchhand.bench.labels import LabelsBenchConfig
-from torchhand.bench.mismatch import MismatchBenchConfig
-from torchhand.bench.model import ModelBenchConfig
-from torchhand.bench.observe import ObserveBenchConfig
-from torchhand.bench.prior import PriorBenchConfig
-from torchhand.bench.refiner import RefinerBenchConfig
-from torchhand.bench.startup import REFERENCE, StartupBenchConfig
-from torchhand.bench.timing import (
+from benchmarks import runner
+from benchmarks.accuracy import AccuracyBenchConfig
+from benchmarks.baseline import ChamferFit
+from benchmarks.calibrate import CalibrateBenchConfig
+from benchmarks.ecm import EcmBenchConfig
+from benchmarks.init import InitBenchConfig
+from benchmarks.labels import LabelsBenchConfig
+from benchmarks.mismatch import MismatchBenchConfig
+from benchmarks.model import ModelBenchConfig
+from benchmarks.observe import ObserveBenchConfig
+from benchmarks.prior import PriorBenchConfig
+from benchmarks.refiner import RefinerBenchConfig
+from benchmarks.startup import REFERENCE, StartupBenchConfig
+from benchmarks.timing import (
     QUICK_TIMING,
     TimingConfig,
     jsonable,
@@ -36,7 +35,8 @@ from torchhand.bench.timing import (
     time_fn,
     write_json,
 )
-from torchhand.bench.workloads import RandomFrames, benchmark_frames
+from benchmarks.workloads import RandomFrames, benchmark_frames
+
 from torchhand.cli import main
 from torchhand.errors import DeviceError, TorchhandError
 from torchhand.hand.model import HandModel
@@ -365,7 +365,7 @@ def test_plans_and_paths():
     assert runner.default_json_path(None, "cpu", "o") == Path("o/bench_cpu.json")
     assert runner.default_json_path(("model", "ecm"), "cpu", "o") == Path("o/bench_model-ecm_cpu.json")
     assert runner.default_json_path(tuple(runner.SUITES), "cpu", "o") == Path("o/bench_all_cpu.json")
-    assert torchhand.bench.SUITES is runner.SUITES  # lazy package export
+    assert benchmarks.SUITES is runner.SUITES  # lazy package export
 
 
 def test_bad_settings_raise_typed_errors():
@@ -425,7 +425,7 @@ def test_machine_info_for_demo_and_eval():
 
 def test_no_pyplot_in_bench():
     """Figures go through torchhand.viz (an Agg canvas): no pyplot, no backend switch (private names: test_package)."""
-    for path in Path(torchhand.bench.__file__).parent.glob("*.py"):
+    for path in Path(benchmarks.__file__).parent.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom):
                 assert "pyplot" not in (node.module or "") and all("pyplot" not in a.name for a in node.names)

@@ -217,21 +217,22 @@ def test_item2_outputs_are_checked_before_any_work(small_files, tmp_path, capsys
     be created) it fails at once, naming the user's path (never a temporary file), and the computation (patched
     here to fail loudly) never starts. The tests run as root, where a chmod 0o555 folder stays writable, so the
     unwritable folder is one under an existing regular file; a chmod'ed folder is tried when not root."""
-    import torchhand.bench.runner
+    import benchmarks.runner
+
+    import torchhand.data.pipeline
     import torchhand.demo
-    import torchhand.eval.evaluate
+    import torchhand.eval.evaluation
     import torchhand.hand.model
-    import torchhand.pipeline
 
     def no_work(*args, **kwargs):
         raise AssertionError("the computation started before the output was checked")
 
-    monkeypatch.setattr(torchhand.pipeline, "simulate_sequence", no_work)
-    monkeypatch.setattr(torchhand.pipeline, "with_carved_voxels", no_work)
-    monkeypatch.setattr(torchhand.pipeline, "load_for_tracking", no_work)
-    monkeypatch.setattr(torchhand.eval.evaluate, "find_sequences", no_work)
+    monkeypatch.setattr(torchhand.data.pipeline, "simulate_sequence", no_work)
+    monkeypatch.setattr(torchhand.data.pipeline, "with_carved_voxels", no_work)
+    monkeypatch.setattr(torchhand.data.pipeline, "load_for_tracking", no_work)
+    monkeypatch.setattr(torchhand.eval.evaluation, "find_sequences", no_work)
     monkeypatch.setattr(torchhand.demo, "simulate_voxels", no_work)
-    monkeypatch.setattr(torchhand.bench.runner, "bench", no_work)
+    monkeypatch.setattr(benchmarks.runner, "bench", no_work)
     monkeypatch.setattr(torchhand.hand.model.HandModel, "load", no_work)
     (tmp_path / "afile").write_text("x")
     seq = str(small_files / "seq.h5")
@@ -325,10 +326,11 @@ def test_item5_eval_tracks_each_file_with_its_own_hand(small_files, tmp_path, ca
 def test_item6_one_device_check_for_every_command():
     """The device check of every command is the one bench had (moved to torchhand.errors, not copied); the
     commands' one-line DeviceError without CUDA are cases of tests/test_bad_input.py (``*-cuda``)."""
-    import torchhand.bench.timing
+    import benchmarks.timing
+
     import torchhand.errors
 
-    assert torchhand.bench.timing.check_device is torchhand.errors.check_device
+    assert benchmarks.timing.check_device is torchhand.errors.check_device
 
 
 def test_nonsense_out_of_limit_poses_are_clamped_with_a_count(tmp_path, capsys):

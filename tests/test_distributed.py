@@ -1,6 +1,8 @@
 """Tests of torchhand.eval.distributed without a process group (the two-process run is in test_evaluate, slow)."""
 
-from torchhand.eval.distributed import Place, all_gather, place_from_env, setup, shard, teardown
+from torchhand.runtime import Place, all_gather, place_from_env, shard
+from torchhand.runtime import setup_distributed as setup
+from torchhand.runtime import teardown_distributed as teardown
 
 
 def test_place_from_the_environment(monkeypatch):

@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-import torchhand.estimate.ecm as ecm_module
+import torchhand.estimate.em as ecm_module
 from torchhand.errors import ShapeError
-from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ecm, estimate_voxel_size
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm, estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_JOINTS, NUM_SEGMENTS, PALM_T
 from torchhand.observe import voxels

@@ -14,14 +14,14 @@ import pytest
 import torch
 
 from torchhand.cli import main
+from torchhand.data.pipeline import simulate_sequence
 from torchhand.data.result import read_result
 from torchhand.data.sequence import read_sequence, write_sequence
-from torchhand.eval import evaluate as evaluate_module
-from torchhand.eval.evaluate import EvalConfig, evaluate, input_identity, result_settings
+from torchhand.eval import evaluation as evaluate_module
+from torchhand.eval.evaluation import EvalConfig, evaluate, input_identity, result_settings
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand import motions
 from torchhand.observe.simulate import SimulationConfig
-from torchhand.pipeline import simulate_sequence
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 SIM = SimulationConfig(voxels="cylinders", cameras=2, resolution=64, voxel_size=0.005)

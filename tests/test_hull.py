@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from torchhand.errors import ShapeError
-from torchhand.estimate.ecm import ECMConfig, ecm
+from torchhand.estimate.em import ECMConfig, ecm
 from torchhand.estimate.hull import HullConfig, fit_hull, hull_phantoms
 from torchhand.estimate.tracker import digit_hypotheses, track
 from torchhand.eval.metrics import mean_keypoint_error

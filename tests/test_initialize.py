@@ -3,8 +3,8 @@ import torch
 
 from torchhand import so3
 from torchhand.errors import DTypeError, ModelError, ShapeError
-from torchhand.estimate.ecm import ecm
-from torchhand.estimate.initialize import (
+from torchhand.estimate.em import ecm
+from torchhand.estimate.initialization import (
     HYPOTHESIS_KINDS,
     InitConfig,
     hypotheses,

@@ -31,11 +31,11 @@ from torchhand.atomic import (
     raise_interrupted,
 )
 from torchhand.data import hdf5
+from torchhand.data.pipeline import simulate_sequence
 from torchhand.data.sequence import read_sequence, write_sequence
-from torchhand.eval.evaluate import EvalConfig, evaluate
+from torchhand.eval.evaluation import EvalConfig, evaluate
 from torchhand.hand import motions
 from torchhand.observe.simulate import SimulationConfig
-from torchhand.pipeline import simulate_sequence
 
 SIM = SimulationConfig(voxels="cylinders", cameras=2, resolution=64, voxel_size=0.005)
 TORCHHAND = [sys.executable, "-m", "torchhand"]

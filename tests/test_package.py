@@ -12,21 +12,12 @@ import torchhand
 
 ROOT = Path(torchhand.__file__).parent
 
-#: Which parts of the package each part may import. Data moves one way: nothing upstream imports anything
-#: downstream (the hand knows nothing of voxels, the estimator nothing of files or cameras). The foundation
-#: modules are shared by every stage; the applications on top may import anything.
-FOUNDATION = {"errors", "layout", "atomic", "so3", "solver", "lazy"}
-ALLOWED = {
-    "foundation": {"foundation"},
-    "hand": {"foundation", "hand"},
-    "observe": {"foundation", "hand", "observe"},
-    "estimate": {"foundation", "hand", "estimate"},
-    "nn": {"foundation", "hand", "estimate", "nn"},
-    "data": {"foundation", "hand", "observe", "estimate", "data"},
-    "eval": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
-    "apps": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
-    "bench": {"foundation", "hand", "observe", "estimate", "nn", "data", "eval", "bench", "apps"},
-}
+#: The components in the one order data flows through them: a module may import its own component and those
+#: before it, never one after it (the hand knows nothing of voxels, the estimator nothing of files or cameras).
+#: The foundation modules are shared by every stage; the applications (cli, demo, view, viz, generate and the
+#: package root, which names the public API) come last. Imports inside functions count like any other.
+ORDER = ("foundation", "hand", "observe", "estimate", "nn", "data", "eval", "apps")
+FOUNDATION = {"errors", "layout", "atomic", "so3", "solver", "lazy", "runtime", "version"}
 
 
 def _modules() -> list[tuple[str, Path]]:
@@ -46,9 +37,9 @@ def _part(module: str) -> str:
     first = parts[1]
     if first in FOUNDATION:
         return "foundation"
-    if first in ("hand", "observe", "estimate", "nn", "data", "eval", "bench"):
+    if first in ORDER:
         return first
-    return "apps"  # cli, demo, viz, pipeline, __main__
+    return "apps"  # cli, demo, view, viz, generate, __main__
 
 
 MODULES = {m for m, _ in _modules()}
@@ -82,7 +73,7 @@ def test_imports_are_absolute():
 
 def test_the_modules_are_found():
     names = {m for m, _ in _modules()}
-    for expected in ("torchhand.hand.model", "torchhand.observe.sfs", "torchhand.estimate.ecm", "torchhand.layout"):
+    for expected in ("torchhand.hand.model", "torchhand.observe.sfs", "torchhand.estimate.em", "torchhand.layout"):
         assert expected in names
 
 
@@ -113,26 +104,98 @@ def test_no_module_imports_another_modules_private_names():
     assert not bad, "private names used across modules:\n" + "\n".join(bad)
 
 
-def test_imports_follow_the_data_flow():
+def _graph() -> dict[str, set[str]]:
+    """Every module's torchhand imports (at module level, inside functions and under ``TYPE_CHECKING``)."""
+    graph = {}
+    for module, path in _modules():
+        tree = ast.parse(path.read_text(), str(path))
+        graph[module] = {name for _, name, _ in _imports(tree)} - {module}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph`` (one per strongly connected component of more than one module, or a module
+    importing itself), each as a path ``[a, b, ..., a]``."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(_path_through(graph, set(component)))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def _path_through(graph, component: set[str]) -> list[str]:
+    """A cycle inside ``component``, found by walking from its smallest member (for the error message)."""
+    start = min(component)
+    path, seen = [start], {start}
+    while True:
+        nxt = min(w for w in graph[path[-1]] if w in component)
+        if nxt in seen:
+            return path[path.index(nxt) :] + [nxt]
+        path.append(nxt)
+        seen.add(nxt)
+
+
+def test_imports_follow_the_one_order_of_components():
     bad = []
     for module, path in _modules():
         src = _part(module)
         tree = ast.parse(path.read_text(), str(path))
         for lineno, name, _ in _imports(tree):
             dst = _part(name)
-            if name == "torchhand" and src != "apps":
-                dst = "apps"
-            if dst not in ALLOWED[src]:
+            if ORDER.index(dst) > ORDER.index(src):
                 bad.append(f"{module}:{lineno} ({src}) imports {name} ({dst})")
-    assert not bad, "imports against the data flow:\n" + "\n".join(bad)
+    assert not bad, "imports against the order " + " < ".join(ORDER) + ":\n" + "\n".join(bad)
+
+
+def test_no_import_cycle_between_modules():
+    cycles = _cycles(_graph())
+    assert not cycles, "import cycles:\n" + "\n".join(" -> ".join(c) for c in cycles)
 
 
 def test_the_checker_sees_a_violation(tmp_path):
-    """The scan is not vacuous: a private import and an upstream import are both caught."""
-    tree = ast.parse("from torchhand.estimate.mixture import _private\nimport torchhand.data.sequence\n")
+    """The scans are not vacuous: a private import, an import against the order (inside a function too) and a
+    cycle are all caught."""
+    tree = ast.parse("from torchhand.estimate.mixture import _private\ndef f():\n    import torchhand.data.sequence\n")
     found = list(_imports(tree))
     assert [n for _, _, names in found for n in names or [] if n.startswith("_")] == ["_private"]
-    assert _part(found[1][1]) not in ALLOWED[_part("torchhand.hand.model")]
+    assert ORDER.index(_part(found[1][1])) > ORDER.index(_part("torchhand.hand.model"))
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c", "a"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_benchmarks_and_examples_live_outside_the_package():
+    assert not (ROOT / "bench").exists()
+    assert (ROOT.parent / "scripts" / "benchmarks" / "runner.py").is_file()
+    assert (ROOT.parent / "scripts" / "train_refiner.py").is_file()
+
+
+def test_no_module_is_over_600_lines():
+    long = {
+        str(p.relative_to(ROOT.parent)): n for p in ROOT.rglob("*.py") if (n := len(p.read_text().splitlines())) > 600
+    }
+    assert not long, f"modules over 600 lines (split them by job): {long}"
 
 
 @pytest.mark.parametrize("name", torchhand.__all__)

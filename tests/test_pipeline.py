@@ -1,4 +1,4 @@
-"""Tests of torchhand.pipeline: the one path from a sequence file to the tracker's inputs, and simulated files."""
+"""Tests of torchhand.data.pipeline: the one path from a sequence file to the tracker's inputs, and simulated files."""
 
 from __future__ import annotations
 
@@ -8,11 +8,7 @@ import pytest
 import torch
 
 from tests.sequence_helpers import make_sequence, write_valid
-from torchhand.data.sequence import read_sequence, write_sequence
-from torchhand.errors import TorchhandError
-from torchhand.hand import motions
-from torchhand.observe.simulate import SimulationConfig
-from torchhand.pipeline import (
+from torchhand.data.pipeline import (
     HandSpec,
     TrackInput,
     UnusableSequenceError,
@@ -22,6 +18,10 @@ from torchhand.pipeline import (
     stack_inputs,
     with_carved_voxels,
 )
+from torchhand.data.sequence import read_sequence, write_sequence
+from torchhand.errors import TorchhandError
+from torchhand.hand import motions
+from torchhand.observe.simulate import SimulationConfig
 
 SIM = SimulationConfig(voxels="none", cameras=3, resolution=48, voxel_size=0.006)
 
@@ -115,8 +115,8 @@ def test_stack_inputs_pads_and_starts_from_frame_0(tmp_path):
 def test_item5_hand_for_file_rules():
     """The file's hand by default; a contradicting hand or side is an error unless overridden; a file without a
     stored hand gets the asked-for or default hand (on the side it records) with a notice."""
+    from torchhand.data.pipeline import HandMismatchError, hand_for_file
     from torchhand.hand.shape import HandShape
-    from torchhand.pipeline import HandMismatchError, hand_for_file
 
     small = HandSpec(HandShape().scaled(0.85))
     attrs = small.attrs()

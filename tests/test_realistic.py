@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from torchhand.errors import TorchhandError
-from torchhand.estimate.ecm import ecm
+from torchhand.estimate.em import ecm
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -156,8 +156,8 @@ def test_simulate_cli_writes_a_readable_file(tmp_path, capsys):
 def test_end_to_end_hull_of_the_realistic_hand(model, tmp_path):
     """simulate_sequence -> file -> carve -> track on an 8-camera hull of the realistic hand."""
     from torchhand.data import read_sequence, write_sequence
+    from torchhand.data.pipeline import load_for_tracking, simulate_sequence, stack_inputs
     from torchhand.estimate import track
-    from torchhand.pipeline import load_for_tracking, simulate_sequence, stack_inputs
 
     truth = motions.wave(model, 30)[:6]
     config = SimulationConfig(voxel_size=0.004, voxels="none", cameras=8, resolution=128, hand_model="realistic")

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from torchhand.eval import report
-from torchhand.eval.evaluate import EvalConfig
+from torchhand.eval.evaluation import EvalConfig
 from torchhand.eval.metrics import summarize
 from torchhand.eval.report import (
     CSV_COLUMNS,

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from torchhand import so3
-from torchhand.estimate.ecm import ECMConfig
+from torchhand.estimate.em import ECMConfig
 from torchhand.estimate.tracker import predict_constant_velocity, track
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -117,7 +117,7 @@ def _wave_frames(model, frames=4, voxel_size=0.005):
 
 
 def test_track_init_auto_matches_the_true_start(model):
-    from torchhand.estimate.initialize import InitConfig
+    from torchhand.estimate.initialization import InitConfig
 
     gt, pts, mask = _wave_frames(model, 3)
     ref = track(model, pts[None], mask[None], init_pose=gt[:1])
@@ -130,7 +130,7 @@ def test_track_init_auto_matches_the_true_start(model):
 
 
 def test_track_recovers_after_a_jump(model):
-    from torchhand.estimate.initialize import InitConfig
+    from torchhand.estimate.initialization import InitConfig
 
     gt, pts, mask = _wave_frames(model, 5)
     gt[3:, 0] += 0.10  # the hand jumps 10 cm and turns over between frames 2 and 3

@@ -1,4 +1,4 @@
-"""The worked example (scripts/train_refiner.py, torchhand.bench.train): its pieces, and its --quick run end to end."""
+"""The worked example (scripts/train_refiner.py, refiner_example): its pieces, and its --quick run end to end."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from benchmarks import train as T
 
 from torchhand import HandModel, so3
-from torchhand.bench import train as T
 from torchhand.errors import TorchhandError
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_refiner.py"

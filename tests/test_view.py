@@ -17,12 +17,12 @@ import torch
 from torchhand import HandModel
 from torchhand.cli import main
 from torchhand.data import read_result, read_sequence, write_result, write_sequence
+from torchhand.data.pipeline import simulate_sequence
 from torchhand.errors import TorchhandError, TorchhandWarning
 from torchhand.estimate import ECMConfig, track
 from torchhand.hand import motions
 from torchhand.layout import NUM_KEYPOINTS, NUM_SEGMENTS
 from torchhand.observe.simulate import SimulationConfig, simulate_voxels
-from torchhand.pipeline import simulate_sequence
 from torchhand.view import parse_frames
 from torchhand.viz import SKELETON, ellipsoid_axes
 

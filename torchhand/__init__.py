@@ -4,7 +4,8 @@ The public names below are imported lazily (on first use), so ``import torchhand
 ``import torch``. The subpackages follow the data flow: :mod:`torchhand.hand` (the model),
 :mod:`torchhand.observe` (cameras, silhouettes, voxels), :mod:`torchhand.estimate` (E-step, M-steps, ECM,
 tracking), :mod:`torchhand.nn` (the refiner and loss for learning pipelines), :mod:`torchhand.data` (files),
-:mod:`torchhand.eval` (metrics, evaluation), :mod:`torchhand.bench`.
+:mod:`torchhand.eval` (metrics, evaluation), then the applications (the CLI, demo, viewer, label generator).
+Benchmarks and the worked training example live beside the package, under ``scripts/``.
 """
 
 from __future__ import annotations
@@ -21,22 +22,25 @@ from torchhand.errors import (
     OutputError,
     ShapeError,
     TorchhandError,
+    set_value_checks,
+    value_checks,
 )
 from torchhand.layout import JOINT_NAMES, KEYPOINT_NAMES, PARAM_NAMES, SEGMENT_NAMES
 from torchhand.lazy import lazy_exports
-
-__version__ = "0.1.0"
+from torchhand.version import __version__
 
 _LAZY = {
     "HandModel": "torchhand.hand.model",
     "HandShape": "torchhand.hand.shape",
-    "ECMConfig": "torchhand.estimate.ecm",
-    "ECMInfo": "torchhand.estimate.ecm",
-    "WIDE_BASIN": "torchhand.estimate.ecm",
-    "ecm": "torchhand.estimate.ecm",
-    "initialize": "torchhand.estimate.initialize",
-    "InitConfig": "torchhand.estimate.initialize",
-    "InitInfo": "torchhand.estimate.initialize",
+    "ECMConfig": "torchhand.estimate.em",
+    "ECMInfo": "torchhand.estimate.em",
+    "WIDE_BASIN": "torchhand.estimate.em",
+    "ecm": "torchhand.estimate.em",
+    "ecm_step": "torchhand.estimate.em",
+    "HealthConfig": "torchhand.estimate.health",
+    "initialize": "torchhand.estimate.initialization",
+    "InitConfig": "torchhand.estimate.initialization",
+    "InitInfo": "torchhand.estimate.initialization",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
     "calibrate_shape": "torchhand.estimate.calibrate",
@@ -52,9 +56,10 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.estimate.calibrate import CalibrationConfig, CalibrationInfo, calibrate_shape
-    from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+    from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm, ecm_step
+    from torchhand.estimate.health import HealthConfig
     from torchhand.estimate.hull import HullConfig, fit_hull
-    from torchhand.estimate.initialize import InitConfig, InitInfo, initialize
+    from torchhand.estimate.initialization import InitConfig, InitInfo, initialize
     from torchhand.estimate.tracker import TrackResult, track
     from torchhand.hand.model import HandModel
     from torchhand.hand.shape import HandShape
@@ -67,6 +72,8 @@ __all__ = [
     "ECMInfo",
     "WIDE_BASIN",
     "ecm",
+    "ecm_step",
+    "HealthConfig",
     "track",
     "TrackResult",
     "initialize",
@@ -94,4 +101,6 @@ __all__ = [
     "FileFormatError",
     "ObservationError",
     "OutputError",
+    "set_value_checks",
+    "value_checks",
 ]

@@ -5,7 +5,7 @@ target (``PID`` the writing process; missing folders are created) and renames it
 completes; on any error, Ctrl-C included, the temporary file is removed and an existing target is left as it was.
 The file ends up with the permissions ``open()`` would give it. :func:`atomic_open` and :func:`atomic_write_text`
 are its text forms (flushed and synced before the rename); HDF5 files use it through
-:func:`torchhand.data.hdf5.write_file`, figures through :func:`torchhand.viz.save_figure`.
+:func:`torchhand.data.hdf5.write_file`, figures through :func:`torchhand.eval.plots.save_figure`.
 
 Interruption:
 

@@ -15,7 +15,6 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
-from torchhand.bench.timing import machine_info, print_table
 from torchhand.errors import check_device, check_output
 from torchhand.estimate import ECMConfig, track
 from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME, mean_keypoint_error, summarize
@@ -23,6 +22,7 @@ from torchhand.hand import motions
 from torchhand.hand.model import HandModel
 from torchhand.observe.cameras import default_rig
 from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
+from torchhand.runtime import machine_info, print_table
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -50,6 +50,7 @@ def run_demo(config: DemoConfig) -> dict:
     :class:`~torchhand.errors.OutputError`); the folder is created only then.
     """
     from torchhand import viz
+    from torchhand.eval import plots
 
     dev = check_device(config.device)
     if config.view:
@@ -104,15 +105,15 @@ def run_demo(config: DemoConfig) -> dict:
     show = sorted({0, config.frames // 5, 2 * config.frames // 5, 3 * config.frames // 5, config.frames - 1})[:6]
     means, covs = model.gaussians(exact.pose[0, show])
     figs = {
-        "ellipsoids": viz.plot_ellipsoids(
+        "ellipsoids": plots.plot_ellipsoids(
             pts[show].cpu(), mask[show].cpu(), means.cpu(), covs.cpu(), out / "ellipsoids.png",
             titles=[f"frame {t}" for t in show],
         ),
-        "joint_angles": viz.plot_joint_angles(
+        "joint_angles": plots.plot_joint_angles(
             gt.cpu(), {f"{v}, {m}": r.pose[0].cpu() for (v, m), r in tracks.items() if v == "cylinders"},
             out / "joint_angles.png",
         ),
-        "keypoint_error": viz.plot_error_over_time(
+        "keypoint_error": plots.plot_error_over_time(
             {f"{v}, {m}": (mean_keypoint_error(r.keypoints[0], model.keypoints(gt)) * 1e3).cpu()
              for (v, m), r in tracks.items()},
             out / "keypoint_error.png",

@@ -173,7 +173,7 @@ def _noise_range(name: str, v, hi: float, whole: bool) -> tuple:
 def config_hash(config: GenerateConfig) -> str:
     """SHA-256 (hex, 16 digits) of the settings that change samples (not ``out``, ``device``, ``shards``,
     ``progress``), and of the package version: shards with another hash are made again on resume."""
-    from torchhand import __version__
+    from torchhand.version import __version__
 
     keep = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "device", "shards", "progress")}
     text = json.dumps({"version": __version__, **keep}, sort_keys=True)
@@ -283,13 +283,13 @@ def generate(config: GenerateConfig) -> dict | None:
     named only some).
     """
     from torchhand.data.labels import file_sha256, write_label_shard
-    from torchhand.eval import distributed
     from torchhand.hand.model import HandModel
+    from torchhand.runtime import all_gather, setup_distributed, teardown_distributed
 
     check_device(config.device)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    place, device = distributed.setup(config.device)
+    place, device = setup_distributed(config.device)
     try:
         chash = config_hash(config)
         plan = shard_plan(config)
@@ -306,13 +306,13 @@ def generate(config: GenerateConfig) -> dict | None:
             write_label_shard(path, samples, first_sample=first, attrs=attrs)
             made += 1
         seconds = time.perf_counter() - t0
-        counts = distributed.all_gather(place, (made, seconds))
+        counts = all_gather(place, (made, seconds))
         if place.rank != 0:
             return None
         attrs = [_complete(_shard_path(out, k), chash, count) for k, _, count in plan]  # one read per shard
         if any(a is None for a in attrs):
             return None
-        from torchhand import __version__
+        from torchhand.version import __version__
 
         manifest = {
             "format": GENERATE_FORMAT,
@@ -340,4 +340,4 @@ def generate(config: GenerateConfig) -> dict | None:
         atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
         return manifest
     finally:
-        distributed.teardown(place)
+        teardown_distributed(place)

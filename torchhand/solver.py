@@ -1,7 +1,7 @@
 """One batched Levenberg-Marquardt state machine with box limits and per-element convergence.
 
 Three loops drive it: :func:`gauss_newton` (inverse kinematics, :meth:`HandModel.fit_keypoints`, and the
-projections of both ECM M-steps) and the exact ECM loop (:mod:`torchhand.estimate.ecm`), which evaluates its
+projections of both ECM M-steps) and the exact ECM loop (:mod:`torchhand.estimate.em`), which evaluates its
 trials with an E-step and accepts them on the observed-data log-posterior. The shared parts live here:
 
 - :class:`LMState`: the batched iteration state (trial and accepted point, cost, damping, iterations,

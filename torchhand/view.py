@@ -180,9 +180,9 @@ def view(config: ViewConfig) -> dict:
     like every command's output (:class:`~torchhand.errors.OutputError`). Raises
     :class:`~torchhand.viz.ViewUnavailable` when rerun is not installed.
     """
+    from torchhand.data.pipeline import HandSpec
     from torchhand.data.result import read_result
     from torchhand.data.sequence import read_sequence
-    from torchhand.pipeline import HandSpec
     from torchhand.viz import import_rerun, log_frame, log_result, log_segment_annotations
 
     import_rerun()

@@ -12,7 +12,7 @@ Format:
 - chunked one frame per chunk, gzip compression.
 
 Other root attributes (strings or numbers) are free metadata; torchhand's writers record the hand there
-(``hand``, ``side``, and ``hand_shape`` JSON or ``hand_urdf`` text: :class:`torchhand.pipeline.HandSpec`) and
+(``hand``, ``side``, and ``hand_shape`` JSON or ``hand_urdf`` text: :class:`torchhand.data.pipeline.HandSpec`) and
 what the voxels are (``voxels``). The cameras are required and must make a rig (positive focal lengths, rigid
 ``T_cam_world``); a voxel-only sequence may have ``C = 0`` cameras.
 

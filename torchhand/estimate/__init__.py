@@ -1,9 +1,8 @@
 """The estimator: the mixture's E-step, the constrained M-steps, the ECM loop and the tracker.
 
 Works on tensors (``points (B, N, 3)`` + ``mask (B, N)``); knows nothing of files, and of cameras only their
-centres (the hull-aware fit, :mod:`torchhand.estimate.hull`). The ECM function
-is ``torchhand.ecm`` (or ``torchhand.estimate.ecm.ecm``): here ``ecm`` names its module; likewise
-``torchhand.initialize`` is ``torchhand.estimate.initialize.initialize``.
+centres (the hull-aware fit, :mod:`torchhand.estimate.hull`). No module shares a name with a function: ``ecm``
+lives in :mod:`torchhand.estimate.em`, ``initialize`` in :mod:`torchhand.estimate.initialization`.
 """
 
 from __future__ import annotations
@@ -13,11 +12,15 @@ from typing import TYPE_CHECKING
 from torchhand.lazy import lazy_exports
 
 _LAZY = {
-    "ECMConfig": "torchhand.estimate.ecm",
-    "ECMInfo": "torchhand.estimate.ecm",
-    "WIDE_BASIN": "torchhand.estimate.ecm",
-    "InitConfig": "torchhand.estimate.initialize",
-    "InitInfo": "torchhand.estimate.initialize",
+    "ECMConfig": "torchhand.estimate.em",
+    "ECMInfo": "torchhand.estimate.em",
+    "WIDE_BASIN": "torchhand.estimate.em",
+    "ecm": "torchhand.estimate.em",
+    "ecm_step": "torchhand.estimate.em",
+    "initialize": "torchhand.estimate.initialization",
+    "InitConfig": "torchhand.estimate.initialization",
+    "InitInfo": "torchhand.estimate.initialization",
+    "HealthConfig": "torchhand.estimate.health",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
     "calibrate_shape": "torchhand.estimate.calibrate",
@@ -31,9 +34,10 @@ __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
     from torchhand.estimate.calibrate import CalibrationConfig, CalibrationInfo, calibrate_shape
-    from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo
+    from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm, ecm_step
+    from torchhand.estimate.health import HealthConfig
     from torchhand.estimate.hull import HullConfig, fit_hull, hull_phantoms
-    from torchhand.estimate.initialize import InitConfig, InitInfo
+    from torchhand.estimate.initialization import InitConfig, InitInfo, initialize
     from torchhand.estimate.tracker import TrackResult, track
 
 __all__ = list(_LAZY)

@@ -18,7 +18,7 @@ for the mixture.
 
 **Mixture** (``"mixture"``): up to ``rounds`` alternations of two steps.
 
-1. *Poses*: :func:`torchhand.estimate.ecm.ecm` on the K frames with the current hand, each frame from its
+1. *Poses*: :func:`torchhand.estimate.em.ecm` on the K frames with the current hand, each frame from its
    previous pose.
 2. *Shape and poses together*: with the mixing weights of that ECM fixed, L-BFGS (``shape_iters`` iterations)
    on the free shape entries and the K poses, minimising the observed-data negative log-likelihood of the mixture
@@ -61,7 +61,7 @@ from dataclasses import dataclass, field
 import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError, check_mask, check_tensor
-from torchhand.estimate.ecm import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import SHAPE_VECTOR_SIZE, HandShape
@@ -133,7 +133,7 @@ class CalibrationConfig:
         occupancy_outliers: the fraction ``eps`` of cells whose label may be wrong (clutter voxels, holes): the
             predicted occupancy is ``eps + (1 - 2 eps) sigmoid(-d / softness)`` (:func:`occupancy_cross_entropy`).
         voxel_size: the grid's spacing for the occupancy stage (metres); ``None``: ``ecm.voxel_size`` when it is a
-            number, else estimated from the voxels (:func:`~torchhand.estimate.ecm.estimate_voxel_size`, the
+            number, else estimated from the voxels (:func:`~torchhand.estimate.em.estimate_voxel_size`, the
             median over the K frames).
     """
 
@@ -197,7 +197,7 @@ class CalibrationInfo:
         rounds: mixture rounds run (0 with ``data_term="occupancy"``). converged: the last stage's last step (a
             mixture round, or the occupancy stage's last L-BFGS iteration) moved no entry by more than ``tol``.
         objective: per mixture round its objective (data + prior, per voxel) after its shape step, floats.
-        ecm: the :class:`~torchhand.estimate.ecm.ECMInfo` of the last pose step.
+        ecm: the :class:`~torchhand.estimate.em.ECMInfo` of the last pose step.
         occupancy: the occupancy stage's objective (mean cross-entropy per cell plus the prior) before and after
             it, ``[before, after]`` (empty without that stage).
     """
@@ -415,7 +415,7 @@ def calibrate_shape(
             and device.
         poses: ``(T, 27)`` starting poses (e.g. the true poses, or a tracking of the sequence with the starting
             hand); ``None``: each frame is initialised without a start
-            (:func:`~torchhand.estimate.initialize.initialize`).
+            (:func:`~torchhand.estimate.initialization.initialize`).
         frames: ``(K,)`` indices of the frames to use; default: ``config.frames`` of them picked by
             :func:`select_frames` among the frames with voxels.
         config: :class:`CalibrationConfig`.
@@ -446,7 +446,7 @@ def calibrate_shape(
     if not bool(has_voxels.any()):
         raise CalibrationError(f"calibrate_shape: none of the {T} frames has voxels")
     if poses is None:
-        from torchhand.estimate.initialize import initialize
+        from torchhand.estimate.initialization import initialize
 
         pick = torch.nonzero(has_voxels).flatten() if frames is None else torch.as_tensor(frames, device=dev)
         start = model.rest_pose(T).to(dev)

@@ -18,7 +18,7 @@ from the truth rather than towards it (measured in ``torchhand bench --suite mis
 pass from the starting pose, which in tracking is the motion prediction.
 
 Shapes: ``B`` frames, ``N`` voxels, ``C`` cameras, ``P`` cylinders. Autograd: none (the phantom set is a boolean
-mask and :func:`~torchhand.estimate.ecm.ecm` records no graph).
+mask and :func:`~torchhand.estimate.em.ecm` records no graph).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.ecm import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.hand.rays import ray_cylinder_hit
 from torchhand.layout import NUM_PARAMS
@@ -163,7 +163,7 @@ def predicted_phantoms(
     hull: HullConfig,
 ) -> torch.Tensor:
     """:func:`hull_phantoms` with the margins and chunk of ``hull``; its ``solid_margin=None`` is the voxel edge
-    (``config.voxel_size``, else the voxels' own spacing, :func:`~torchhand.estimate.ecm.estimate_voxel_size`)."""
+    (``config.voxel_size``, else the voxels' own spacing, :func:`~torchhand.estimate.em.estimate_voxel_size`)."""
     margin = hull.solid_margin
     if margin is None:
         margin = config.voxel_size if config.voxel_size is not None else estimate_voxel_size(points, mask)
@@ -180,16 +180,16 @@ def fit_hull(
     config: ECMConfig | None = None,
     hull: HullConfig | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, ECMInfo, torch.Tensor]:
-    """:func:`~torchhand.estimate.ecm.ecm` on visual-hull voxels with the model's predicted phantoms left out.
+    """:func:`~torchhand.estimate.em.ecm` on visual-hull voxels with the model's predicted phantoms left out.
 
     Args:
-        points, mask, init, log_weights, config: as for :func:`~torchhand.estimate.ecm.ecm`.
+        points, mask, init, log_weights, config: as for :func:`~torchhand.estimate.em.ecm`.
         camera_centers: ``(C, 3)`` or ``(B, C, 3)``, the centres of the cameras the hull was carved from, in the
             points' frame.
         hull: the :class:`HullConfig` (default one pass, phantoms at ``init``).
 
     Returns:
-        ``pose (B, 27)``, ``log_weights (B, K)``, the last pass's :class:`~torchhand.estimate.ecm.ECMInfo` (its
+        ``pose (B, 27)``, ``log_weights (B, K)``, the last pass's :class:`~torchhand.estimate.em.ECMInfo` (its
         ``iterations`` those of all passes) and the phantom mask ``(B, N)`` it was fitted without. Each pass's
         joint prior pulls towards that pass's start.
     """

@@ -10,10 +10,10 @@ from tqdm.auto import tqdm
 
 from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.ecm import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
 from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
 from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull, predicted_phantoms
-from torchhand.estimate.initialize import InitConfig, initialize
+from torchhand.estimate.initialization import InitConfig, initialize
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import DIGIT_JOINTS
 from torchhand.layout import DIGITS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
@@ -38,7 +38,7 @@ class TrackResult:
     re-initialisation; frame 0 of ``init="auto"`` is not counted).
 
     ``empty``: the frame has no voxels. ``sparse``: it has voxels, but far fewer than the hand's volume predicts
-    (``ECMConfig.sparse_fraction``, see :class:`~torchhand.estimate.ecm.ECMInfo`); an empty frame is not sparse.
+    (``ECMConfig.sparse_fraction``, see :class:`~torchhand.estimate.em.ECMInfo`); an empty frame is not sparse.
     Neither is fitted: such a frame keeps the previous frame's pose and is not ``converged``.
     """
 
@@ -140,7 +140,7 @@ def sequence_offset(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 def sequence_voxel_size(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Each sequence's voxel size ``(S,)`` from ``points (S, T, N, 3)``, ``mask (S, T, N)``: the
-    :func:`~torchhand.estimate.ecm.estimate_voxel_size` of its first frame with voxels (0.003 for a sequence
+    :func:`~torchhand.estimate.em.estimate_voxel_size` of its first frame with voxels (0.003 for a sequence
     without any)."""
     S, T, N, _ = points.shape
     if T == 0 or N == 0:
@@ -174,13 +174,13 @@ def track(
         init_pose: ``(S, 27)`` pose of frame 0's start; or init_keypoints: ``(S, 21, 3)``, fitted by
             :meth:`HandModel.fit_keypoints`. Either is cast to the model's dtype.
         init: ``"auto"`` instead of either: each sequence's first frame with voxels is fitted without a start by
-            :func:`~torchhand.estimate.initialize.initialize` (with ``init_config``; its final ECM settings are
+            :func:`~torchhand.estimate.initialization.initialize` (with ``init_config``; its final ECM settings are
             ``config``), and tracking goes on from there.
         config: the ECM settings. velocity: start each frame from a constant-velocity prediction of the two
             previous poses (``False``: from the previous pose, the paper's warm start). progress: show a progress
             bar over frames.
         recover: re-initialise a frame judged lost (health score below 0, :mod:`torchhand.estimate.health` with
-            ``health``): :func:`~torchhand.estimate.initialize.initialize` with the motion prediction as one of its
+            ``health``): :func:`~torchhand.estimate.initialization.initialize` with the motion prediction as one of its
             hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next frame
             starts from it without a velocity. Off by default (the health score is computed anyway); the check
             reads one flag per frame from the device.
@@ -203,7 +203,7 @@ def track(
         each sequence's voxel size is estimated once (:func:`sequence_voxel_size`); it sets the occupied outlier
         density and the ``sparse`` flag. Nothing depends on where the data lie: each sequence is tracked shifted
         by :func:`sequence_offset` (exact), every frame fitted centred on its voxels (see
-        :func:`~torchhand.estimate.ecm.ecm`).
+        :func:`~torchhand.estimate.em.ecm`).
     """
     check_tensor(points, "S T N 3", "points")
     check_mask(mask, points)

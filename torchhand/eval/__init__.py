@@ -1,9 +1,8 @@
 """Evaluation: accuracy metrics, and the multi-sequence evaluation (torchrun-sharded) with its report.
 
 - :mod:`torchhand.eval.metrics`: the metrics, pure functions on tensors (mean keypoint error, curves, angles).
-- :mod:`torchhand.eval.evaluate`: the driver ``evaluate(EvalConfig(...))``: load, track in batches, score,
-  report (import it from the module: ``torchhand.eval.evaluate`` names the module).
-- :mod:`torchhand.eval.distributed`: the process's place in a torchrun job.
+- :mod:`torchhand.eval.evaluation`: the driver ``evaluate(EvalConfig(...))``: load, track in batches (sharded over
+  a torchrun job by :mod:`torchhand.runtime`), score, report.
 - :mod:`torchhand.eval.report`: the records, ``report.json``, ``per_sequence.csv`` and the plots.
 """
 
@@ -14,9 +13,10 @@ from typing import TYPE_CHECKING
 from torchhand.lazy import lazy_exports
 
 _LAZY = {
-    "EvalConfig": "torchhand.eval.evaluate",
-    "EvaluationError": "torchhand.eval.evaluate",
-    "find_sequences": "torchhand.eval.evaluate",
+    "EvalConfig": "torchhand.eval.evaluation",
+    "evaluate": "torchhand.eval.evaluation",
+    "EvaluationError": "torchhand.eval.evaluation",
+    "find_sequences": "torchhand.eval.evaluation",
     "REPORT_FORMAT": "torchhand.eval.report",
     "PAPER_SECONDS_PER_FRAME": "torchhand.eval.metrics",
     "keypoint_errors": "torchhand.eval.metrics",
@@ -30,7 +30,7 @@ _LAZY = {
 __getattr__, __dir__ = lazy_exports(__name__, _LAZY)
 
 if TYPE_CHECKING:
-    from torchhand.eval.evaluate import EvalConfig, EvaluationError, find_sequences
+    from torchhand.eval.evaluation import EvalConfig, EvaluationError, evaluate, find_sequences
     from torchhand.eval.metrics import (
         PAPER_SECONDS_PER_FRAME,
         failure_rate,

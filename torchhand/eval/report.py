@@ -48,7 +48,7 @@ __all__ = [
     "RESULTS_FOLDER",
 ]
 
-#: the report folder's subfolder of per-sequence result files (``results/NAME.h5``, see ``torchhand.eval.evaluate``)
+#: the report folder's subfolder of per-sequence result files (``results/NAME.h5``, see ``torchhand.eval.evaluation``)
 RESULTS_FOLDER = "results"
 
 REPORT_FORMAT = "torchhand.eval"
@@ -277,7 +277,7 @@ def write_plots(out: Path, sequences: list[dict], records: list[SequenceRecord],
     "error_over_time": path}}}``, paths relative to ``out``; a sequence (or all of them) without a frame to score
     has no plots (None).
     """
-    from torchhand import viz
+    from torchhand.eval import plots as figures
 
     plots = out / "plots"
 
@@ -292,7 +292,7 @@ def write_plots(out: Path, sequences: list[dict], records: list[SequenceRecord],
     if m_all["auc"] is not None:
         label = f"all ({m_all['scored_frames']} frames, AUC {m_all['auc']:.3f})"
         listing["overall_curve"] = saved(
-            viz.plot_curve(
+            figures.plot_curve(
                 {label: curve(m_all)}, plots / "curve_overall.png", title="worst keypoint error, all sequences"
             )
         )
@@ -301,14 +301,14 @@ def write_plots(out: Path, sequences: list[dict], records: list[SequenceRecord],
         if s["metrics"]["auc"] is None:
             listing["sequences"][name] = {"curve": None, "error_over_time": None}
             continue
-        c = viz.plot_curve(
+        c = figures.plot_curve(
             {f"{name} (AUC {s['metrics']['auc']:.3f})": curve(s["metrics"])},
             plots / f"curve_{name}.png",
             title=f"worst keypoint error, {name}",
         )
         err = mean_keypoint_error(r.keypoints.double(), r.true_keypoints) * 1e3
         err = torch.where(r.empty.bool(), torch.nan, err)
-        e = viz.plot_error_over_time({"mean keypoint error": err}, plots / f"error_{name}.png", title=name)
+        e = figures.plot_error_over_time({"mean keypoint error": err}, plots / f"error_{name}.png", title=name)
         listing["sequences"][name] = {"curve": saved(c), "error_over_time": saved(e)}
     return listing
 

@@ -42,6 +42,8 @@ __all__ = [
     "static",
     "fist_closing",
     "from_array",
+    "MOTIONS",
+    "motion",
 ]
 
 _FLEXION_SUFFIXES = ("_flex", "_pip", "_dip", "_ip")
@@ -382,3 +384,30 @@ def from_array(model, poses) -> torch.Tensor:
     x = x.detach().to(device=model.device, dtype=model.dtype)
     check_finite(x, f"poses (as {model.dtype})")
     return model.clamp(x)
+
+
+# ---------------------------------------------------------------------------------------------- by name
+#: the motions by name, as ``torchhand simulate --motion`` offers them: the wave, a random motion, the fast
+#: fist, and each of :data:`NAMED_POSES` held still
+MOTIONS = ("wave", "random", "fist-closing", *NAMED_POSES)
+
+
+def motion(model, name: str, frames: int, seed: int = 0) -> torch.Tensor:
+    """The motion ``name`` (one of :data:`MOTIONS`) over ``frames`` frames: ``(T, 27)``.
+
+    ``"wave"`` is :func:`wave` (at least 5 frames), ``"random"`` :func:`random_motion` seeded by ``seed``,
+    ``"fist-closing"`` :func:`fist_closing` closing in two thirds of the frames, and a name of
+    :data:`NAMED_POSES` that pose held (:func:`static`).
+    """
+    if name not in MOTIONS:
+        raise TorchhandError(f"motion: expected one of {', '.join(MOTIONS)}, got {name!r}")
+    least = 5 if name == "wave" else 1
+    if isinstance(frames, int) and not isinstance(frames, bool) and frames < least:
+        raise TorchhandError(f"frames: the {name} motion needs at least {least} frame(s), got {frames}")
+    if name == "wave":
+        return wave(model, frames)
+    if name == "random":
+        return random_motion(model, frames, seed=seed)
+    if name == "fist-closing":
+        return fist_closing(model, frames, max(2, round(2 * frames / 3)))
+    return static(model, name, frames)

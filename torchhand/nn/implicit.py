@@ -21,7 +21,7 @@ Backward modes (``HandRefiner(backward=...)``):
   gives exactly the implicit derivative. Joint angles on a limit (an active bound) get no gradient.
   ``hessian="gauss-newton"`` uses the exact M-step's ``J^T J`` instead (cheaper, approximate: its error is
   measured by ``torchhand bench --suite refiner``).
-- ``"unroll"``: autograd through the last ``k`` ECM iterations (:func:`~torchhand.estimate.ecm.ecm_step`), run
+- ``"unroll"``: autograd through the last ``k`` ECM iterations (:func:`~torchhand.estimate.em.ecm_step`), run
   from the detached converged fit: truncated back-propagation, its graph memory grows with ``k``.
 """
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchhand.estimate.ecm import ECMConfig, ecm_step
+from torchhand.estimate.em import ECMConfig, ecm_step
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, sufficient_statistics_kn, voxel_features
 from torchhand.estimate.mstep import ExactObjective, prior_weights
 from torchhand.hand.model import HandModel
@@ -86,7 +86,7 @@ def negative_log_posterior(
     prior_scale: float = 1.0,
 ) -> torch.Tensor:
     """``F (B,)`` of the module doc at ``pose (B, 27)`` for ``points (B, N, 3)``, ``mask (B, N)`` and the start
-    ``init_pose (B, 27)`` (its joint angles clamped into the limits, as :func:`~torchhand.estimate.ecm.ecm`
+    ``init_pose (B, 27)`` (its joint angles clamped into the limits, as :func:`~torchhand.estimate.em.ecm`
     does); differentiable twice in all of them and in the model's shape."""
     cfg = constants.config
     nll = mixture_nll(
@@ -126,7 +126,7 @@ def posterior_constants(
 
 
 def _outlier_log_density(pts, mask, config, voxel_size):
-    """The outlier component's log-density ``(B,)`` of the final stage (as :func:`~torchhand.estimate.ecm.ecm`)."""
+    """The outlier component's log-density ``(B,)`` of the final stage (as :func:`~torchhand.estimate.em.ecm`)."""
     box = outlier_log_density(pts, mask)
     if config.outlier_density == "box":
         return box
@@ -274,7 +274,7 @@ def unrolled_steps(
     steps: int,
     damping: float = 1e-3,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``steps`` ECM iterations (:func:`~torchhand.estimate.ecm.ecm_step`, final stage) from the detached fit
+    """``steps`` ECM iterations (:func:`~torchhand.estimate.em.ecm_step`, final stage) from the detached fit
     ``pose (B, 27)``, ``log_weights (B, K)``, recorded by autograd: the pose ``(B, 27)`` and log weights after
     them, differentiable in ``points``, ``init_pose`` (the joint prior pulls towards it) and the model's shape."""
     centre = (points * mask[..., None]).sum(1) / mask.sum(1).clamp(min=1)[:, None]

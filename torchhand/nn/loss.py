@@ -1,6 +1,6 @@
 """The differentiable self-supervised loss: the observed-data negative log-likelihood of voxels under the hand.
 
-The model is the estimator's (:mod:`torchhand.estimate.mixture`, :func:`torchhand.estimate.ecm.ecm`): the 16
+The model is the estimator's (:mod:`torchhand.estimate.mixture`, :func:`torchhand.estimate.em.ecm`): the 16
 segment Gaussians of the posed hand plus a uniform outlier component, mixed with weights ``w (B, K)``,
 
 ``nll = - sum_n mask_n log( sum_k w_k N(x_n; mu_k, Sigma_k + v I) + w_out u )``
@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
-from torchhand.estimate.ecm import estimate_voxel_size, initial_log_weights
+from torchhand.estimate.em import estimate_voxel_size, initial_log_weights
 from torchhand.estimate.mixture import log_gaussians_kn, outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS
@@ -179,7 +179,7 @@ def mixture_nll(
         points: ``(..., N, 3)`` voxel centres, mask: ``(..., N)`` bool (padding False; a frame without voxels has
             loss 0).
         log_weights: ``(..., K)`` log mixing weights, K = 17 with ``outliers`` (the outlier last), else 16
-            (default: the segments' volume shares and ``outlier_weight``, :func:`~torchhand.estimate.ecm.ecm`'s
+            (default: the segments' volume shares and ``outlier_weight``, :func:`~torchhand.estimate.em.ecm`'s
             start; pass ``ecm``'s returned weights to score its fit).
         outliers: include the uniform outlier component.
         outlier_density: ``"box"`` (uniform over the voxels' bounding box grown by 1 cm; differentiable in the

@@ -1,7 +1,7 @@
 """HandRefiner: batched ECM pose refinement as an ``nn.Module``, with a chosen gradient contract.
 
 A network predicts rough poses (or keypoints) from voxels; the refiner fits the hand to the voxels from there
-(:func:`torchhand.estimate.ecm.ecm`, coarse-to-fine from rough starts by default) and returns the refined pose,
+(:func:`torchhand.estimate.em.ecm`, coarse-to-fine from rough starts by default) and returns the refined pose,
 its keypoints and the fit's outcome per frame. How gradients pass through the fit is the ``backward`` setting
 (:mod:`torchhand.nn.implicit`): ``"none"`` (detached, the default: test-time refinement, pseudo-labels),
 ``"implicit"`` (implicit function theorem at the optimum) or ``"unroll"`` (the last ``k`` iterations).
@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
-from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ECMInfo, ecm, estimate_voxel_size
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm, estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS
 from torchhand.nn.implicit import (
@@ -39,7 +39,7 @@ __all__ = ["HandRefiner", "RefinerResult", "refiner_config"]
 
 def refiner_config(**changes) -> ECMConfig:
     """The refiner's default ECM settings: the exact M-step with the coarse-to-fine stages on
-    (:data:`~torchhand.estimate.ecm.WIDE_BASIN`: blurred segments first, for single frames from rough starts such
+    (:data:`~torchhand.estimate.em.WIDE_BASIN`: blurred segments first, for single frames from rough starts such
     as a network's output), then ``changes``."""
     return dataclasses.replace(ECMConfig(method="exact", coarse_to_fine=WIDE_BASIN), **changes)
 
@@ -57,7 +57,7 @@ class RefinerResult:
         converged: ``(...)`` bool, the fit converged (False for empty or sparse frames, which keep their start).
         iterations: ``(...)`` ECM iterations (plus polishing Newton iterations).
         log_weights: ``(..., K)`` the converged mixing weights (detached).
-        info: the :class:`~torchhand.estimate.ecm.ECMInfo` of the fit (flat batch).
+        info: the :class:`~torchhand.estimate.em.ECMInfo` of the fit (flat batch).
         constants: what the refined objective held fixed (:class:`~torchhand.nn.implicit.PosteriorConstants`,
             flat batch; None without polishing or the implicit mode).
     """

@@ -46,6 +46,7 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_PARAMS
 from torchhand.observe import voxels as _voxels
 from torchhand.observe.cameras import Cameras
+from torchhand.observe.voxels import check_voxel_size
 
 __all__ = [
     "TAPER_START",
@@ -201,8 +202,6 @@ def realistic_voxels(
     Returns ``points (T, N, 3)``, ``mask (T, N)`` and ``labels (T, N)``: the segment (0 palm, 1-15 the digits'
     segments) whose own distance is the least at the voxel.
     """
-    from torchhand.observe.simulate import check_voxel_size
-
     vs = check_voxel_size(voxel_size)
     hand = realistic_hand(model, poses)
     lo, hi = hand.bounds(vs)

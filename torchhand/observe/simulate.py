@@ -2,7 +2,7 @@
 
 The voxel simulator and the renderer use the same solids (the model's cylinders, plus an optional forearm
 cylinder below the palm), so voxel and silhouette data agree. Everything here returns tensors; the sequence
-file of a simulation is built by :func:`torchhand.pipeline.simulate_sequence`.
+file of a simulation is built by :func:`torchhand.data.pipeline.simulate_sequence`.
 """
 
 from __future__ import annotations
@@ -21,10 +21,9 @@ from torchhand.observe import morphology, render, voxels
 from torchhand.observe.cameras import Cameras, check_visibility, default_rig
 from torchhand.observe.grid import Grid
 from torchhand.observe.sfs import ProjectionCache, carve, occupancy_to_points
+from torchhand.observe.voxels import check_voxel_size
 
 __all__ = [
-    "MAX_VOXEL_SIZE",
-    "check_voxel_size",
     "HAND_MODELS",
     "SimulationConfig",
     "solids",
@@ -41,21 +40,6 @@ __all__ = [
 
 #: the observed hands of :attr:`SimulationConfig.hand_model`
 HAND_MODELS = ("cylinders", "realistic")
-
-#: the largest voxel edge (m) that still resolves a hand: a finger is about 0.02 m thick
-MAX_VOXEL_SIZE = 0.02
-
-
-def check_voxel_size(voxel_size: float, name: str = "voxel_size") -> float:
-    """``voxel_size`` as a float; :class:`~torchhand.errors.TorchhandError` unless in ``(0, MAX_VOXEL_SIZE]``
-    (a larger voxel makes a hand of a handful of voxels)."""
-    ok = isinstance(voxel_size, int | float) and not isinstance(voxel_size, bool)
-    if not ok or not 0 < voxel_size <= MAX_VOXEL_SIZE:
-        raise TorchhandError(
-            f"{name}: expected a voxel edge in (0, {MAX_VOXEL_SIZE}] m (a finger is about 0.02 m thick), "
-            f"got {voxel_size!r}"
-        )
-    return float(voxel_size)
 
 
 def _check_range(config, name: str, lo: float, hi: float | None, integer: bool = False, optional: bool = False):

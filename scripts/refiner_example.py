@@ -505,7 +505,7 @@ def plot(payload: dict, path: str | Path) -> Path:
     error of every variant; written atomically."""
     import numpy as np
 
-    from torchhand.viz import new_figure, save_figure
+    from torchhand.eval.plots import new_figure, save_figure
 
     fig = new_figure(13.0, 3.8)
     axes = fig.subplots(1, 3)
@@ -555,8 +555,9 @@ def run(config: TrainConfig, log=print) -> dict:
     """Generate, train both networks, refine, score; writes ``results.json``, ``train_refiner.png`` and
     ``networks.pt`` (both networks' state_dicts and their test poses, network and refined) into ``config.out``
     (atomically) and returns the payload (``results``, ``targets``, ``history``, ``timing_s``)."""
+    from benchmarks.timing import machine_info, write_json
+
     from torchhand.atomic import atomic_path
-    from torchhand.bench.timing import machine_info, write_json
 
     if config.threads is not None:
         torch.set_num_threads(config.threads)

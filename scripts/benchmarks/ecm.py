@@ -1,13 +1,13 @@
 """Suite ``ecm``: tracking throughput against batch size and voxel size, ``exact`` and ``paper`` side by side.
 
-Public API only (:func:`torchhand.estimate.ecm.ecm`, :func:`torchhand.estimate.tracker.track`); inputs from fixed
-seeds; timed through :func:`torchhand.bench.timing.measure` (warm-up whose output gives the accuracy columns, CUDA
+Public API only (:func:`torchhand.estimate.em.ecm`, :func:`torchhand.estimate.tracker.track`); inputs from fixed
+seeds; timed through :func:`benchmarks.timing.measure` (warm-up whose output gives the accuracy columns, CUDA
 sync inside the timed region, median and IQR, adaptive repeats).
 
 Workloads (``EcmBenchConfig.workloads``):
 
 - ``tracking``: one ``ecm`` fit per frame (``ECMConfig`` defaults) of filled-cylinder voxels of random in-limit
-  poses (:func:`torchhand.bench.workloads.benchmark_frames`, one pool per voxel size and method, the first ``b``
+  poses (:func:`benchmarks.workloads.benchmark_frames`, one pool per voxel size and method, the first ``b``
   frames per batch), started from the true pose perturbed; method ``exact`` on the whole sweep, ``paper`` at a
   subset (``paper_batches`` at ``paper_voxel_size``).
 - ``sequences``: ``sequences`` random motions of ``sequence_frames`` frames (seeds 100, 101, ...), filled
@@ -26,8 +26,8 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import (
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import (
     QUICK_TIMING,
     TimingConfig,
     check_device,
@@ -36,9 +36,9 @@ from torchhand.bench.timing import (
     print_table,
     print_targets,
 )
-from torchhand.bench.workloads import RandomFrames, keypoint_error_mm
+from benchmarks.workloads import RandomFrames, keypoint_error_mm
 from torchhand.errors import TorchhandError
-from torchhand.estimate.ecm import ECMConfig, ecm
+from torchhand.estimate.em import ECMConfig, ecm
 from torchhand.estimate.tracker import track
 from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME
 from torchhand.hand import motions

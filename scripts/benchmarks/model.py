@@ -33,8 +33,8 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, print_table, print_targets, timed_once
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, measure, print_table, print_targets, timed_once
 from torchhand.errors import value_checks
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand.model import HandModel

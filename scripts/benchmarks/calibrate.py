@@ -22,8 +22,8 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, print_table, print_targets
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, print_table, print_targets
 from torchhand.errors import TorchhandError
 from torchhand.estimate.calibrate import DATA_TERMS, CalibrationConfig, calibrate_shape
 from torchhand.estimate.tracker import track

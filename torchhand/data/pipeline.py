@@ -39,8 +39,8 @@ from torchhand.errors import (
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.simulate import SimulationConfig, check_voxel_size, simulate_observations, visual_hull
-from torchhand.observe.voxels import pad_stack
+from torchhand.observe.simulate import SimulationConfig, simulate_observations, visual_hull
+from torchhand.observe.voxels import check_voxel_size, pad_stack
 
 __all__ = [
     "UnusableSequenceError",
@@ -61,7 +61,7 @@ Init = Literal["pose", "keypoints", "auto"]
 
 def default_init(seq: SequenceData) -> str:
     """The start a sequence allows by default: ``"pose"`` when it holds ``/pose``, else ``"keypoints"`` when it
-    holds ``/keypoints``, else ``"auto"`` (:func:`torchhand.estimate.initialize.initialize`, no ground truth)."""
+    holds ``/keypoints``, else ``"auto"`` (:func:`torchhand.estimate.initialization.initialize`, no ground truth)."""
     if seq.pose is not None:
         return "pose"
     return "keypoints" if seq.keypoints is not None else "auto"
@@ -323,7 +323,7 @@ def load_for_tracking(
 
     Args:
         init: what frame 0 starts from: the true ``"pose"``, the true ``"keypoints"`` (fitted), ``"auto"`` (no
-            ground truth: :func:`torchhand.estimate.initialize.initialize`), or None: the file's
+            ground truth: :func:`torchhand.estimate.initialization.initialize`), or None: the file's
             :func:`default_init` (recorded in :attr:`TrackInput.init`).
         voxel_size: of the carving (m). for_metrics: the file must also hold ``/keypoints``, to score against.
         hand, side, override_hand: the hand asked for, see :func:`hand_for_file` (its notice for a file that

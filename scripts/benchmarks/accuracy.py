@@ -2,9 +2,9 @@
 
 Every row is measured for both M-steps in the one run. Tracking starts each frame from a constant-velocity
 prediction for ``exact`` (the tracker's default) and from the previous estimate for ``paper`` (the paper's
-protocol; :func:`torchhand.bench.ecm.track_with_protocol`), frame 0 from the true pose. Keypoint error = mean
+protocol; :func:`benchmarks.ecm.track_with_protocol`), frame 0 from the true pose. Keypoint error = mean
 Euclidean distance over the 21 keypoints (:func:`torchhand.eval.metrics.mean_keypoint_error`); joint-angle error
-over the 21 joint angles. Times are single synchronised runs (:func:`torchhand.bench.timing.timed_once`): they
+over the 21 joint angles. Times are single synchronised runs (:func:`benchmarks.timing.timed_once`): they
 are context, the ``ecm`` suite measures speed.
 
 Sections:
@@ -32,12 +32,12 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.ecm import METHODS, track_with_protocol
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, print_table, print_targets, timed_once
-from torchhand.bench.workloads import keypoint_error_mm
+from benchmarks.ecm import METHODS, track_with_protocol
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, print_table, print_targets, timed_once
+from benchmarks.workloads import keypoint_error_mm
 from torchhand.errors import TorchhandError
-from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ecm
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm
 from torchhand.eval.metrics import joint_angle_errors
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -160,7 +160,7 @@ def _basin(model: HandModel, config: AccuracyBenchConfig, dev: torch.device) -> 
 
 
 def _plot_basin(config: AccuracyBenchConfig, success: dict, path: Path) -> None:
-    from torchhand.viz import plot_success
+    from torchhand.eval.plots import plot_success
 
     joint_deg, rot_deg, trans_m = BASIN_UNIT
     plot_success(

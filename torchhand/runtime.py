@@ -1,17 +1,15 @@
-"""The benchmark method: timing, contention calibration, the machine record, tables and JSON.
+"""What the package needs to know of the process it runs in: timing, the machine record, JSON, torchrun.
 
-Method (after kornia's ``benchmarks/README.md``; house style principle 11):
-
-- **Warm-up**: every workload runs untimed first (``TimingConfig.warmup`` calls); the first call's result is
-  what the suites score (accuracy columns), its time sizes the repeats.
-- **Synchronised**: on CUDA, ``torch.cuda.synchronize`` runs inside the timed region, before the clock stops.
-- **Median and spread**: each workload reports the median, the interquartile range, min and max of its repeats.
-- **Adaptive repeats**: ``budget_s / first call`` repeats, clipped to ``min_repeats..max_repeats``.
-- **Contention calibration**: a fixed elementwise op (``x * x + x`` on 2^19 floats) is timed before and after
-  every suite (:func:`calibration_ms`); the two numbers go into the JSON, so a run slowed down by a busy
-  neighbour shows itself (their ratio far from 1, or both far above a quiet machine's).
-- **Machine record** (:func:`machine_info`): package versions, commit, cores, threads and device, written beside
-  every result by :func:`write_json` (atomic, strict JSON: non-finite numbers become ``null``).
+- Timing: :func:`sync` (wait for a CUDA device's queued work) and :func:`time_fn` (warm-up, then the median and
+  spread of synchronised repeats), used by the demo and the benchmark suites under ``scripts/benchmarks``.
+- The machine record (:func:`machine_info`): package versions, commit, cores, threads and device, written beside
+  every benchmark result and into eval and demo reports; :func:`print_table`, :func:`jsonable` and
+  :func:`write_json` (atomic, strict JSON: non-finite numbers become ``null``).
+- The place in a ``torchrun`` job (:class:`Place`): without torchrun (``WORLD_SIZE`` unset or 1) everything here
+  is a no-op for one process. Under torchrun each process learns its ``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK``
+  from the environment; :func:`setup_distributed` joins the process group (gloo on CPU; nccl on CUDA, with the
+  device ``cuda:LOCAL_RANK``) unless the caller already did, and :func:`teardown_distributed` leaves it again when
+  :func:`setup_distributed` joined it. :func:`shard` splits work round robin, :func:`all_gather` collects it.
 """
 
 from __future__ import annotations
@@ -27,60 +25,31 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from typing import Any
 
 import torch
 
 from torchhand.atomic import atomic_write_text
-from torchhand.errors import TorchhandError, check_device  # check_device: the package's one device check
+from torchhand.errors import TorchhandError
+from torchhand.version import __version__
 
 __all__ = [
-    "TimingConfig",
-    "QUICK_TIMING",
-    "check_device",
     "sync",
     "time_fn",
-    "measure",
-    "timed_once",
-    "per_frame",
-    "calibration_ms",
     "machine_info",
     "print_table",
-    "print_targets",
     "jsonable",
     "write_json",
+    "Place",
+    "place_from_env",
+    "setup_distributed",
+    "shard",
+    "all_gather",
+    "teardown_distributed",
 ]
 
 
-@dataclass(frozen=True)
-class TimingConfig:
-    """How often a workload runs.
-
-    Attributes:
-        budget_s: seconds of timed calls to aim for per workload.
-        min_repeats, max_repeats: bounds on the timed calls.
-        warmup: untimed calls first (at least one: its result is returned, its time sizes the repeats).
-    """
-
-    budget_s: float = 3.0
-    min_repeats: int = 3
-    max_repeats: int = 10
-    warmup: int = 1
-
-    def __post_init__(self) -> None:
-        if not self.budget_s > 0:
-            raise TorchhandError(f"budget_s: expected > 0, got {self.budget_s}")
-        if not 1 <= self.min_repeats <= self.max_repeats:
-            raise TorchhandError(
-                f"repeats: expected 1 <= min_repeats <= max_repeats, got {self.min_repeats}, {self.max_repeats}"
-            )
-        if self.warmup < 1:
-            raise TorchhandError(f"warmup: expected >= 1, got {self.warmup}")
-
-
-#: the timing of ``--quick`` runs: one or two repeats within a fifth of a second
-QUICK_TIMING = TimingConfig(budget_s=0.2, min_repeats=1, max_repeats=2)
-
-
+# ---------------------------------------------------------------------------------------------- timing
 def sync(device: str | torch.device | None) -> None:
     """Wait for ``device``'s queued work (a no-op off CUDA)."""
     if device is not None and torch.device(device).type == "cuda":
@@ -117,53 +86,6 @@ def time_fn(fn: Callable[[], object], repeats: int = 10, warmup: int = 2, device
     return _stats(times)
 
 
-def measure(fn: Callable[[], object], device, timing: TimingConfig | None = None) -> tuple[object, dict[str, float]]:
-    """Warm up, fit the repeats to the budget, time; returns the first call's result and :func:`time_fn`'s dict."""
-    timing = timing or TimingConfig()
-    out, first = timed_once(fn, device)
-    for _ in range(timing.warmup - 1):
-        fn()
-    repeats = int(min(timing.max_repeats, max(timing.min_repeats, timing.budget_s // max(first, 1e-9))))
-    return out, time_fn(fn, repeats=repeats, warmup=0, device=device)
-
-
-def timed_once(fn: Callable[[], object], device) -> tuple[object, float]:
-    """One synchronised call of ``fn``: its result and wall time in seconds (for workloads run once)."""
-    sync(device)
-    t0 = time.perf_counter()
-    out = fn()
-    sync(device)
-    return out, time.perf_counter() - t0
-
-
-def per_frame(t: dict[str, float], batch: int) -> dict[str, float]:
-    """A :func:`time_fn` dict of calls on ``batch`` frames as per-frame numbers (ms) and the call's own."""
-    return {
-        "ms_per_frame": t["median"] * 1e3 / batch,
-        "ms_per_frame_iqr": t["iqr"] * 1e3 / batch,
-        "ms_per_frame_min": t["min"] * 1e3 / batch,
-        "frames_per_s": batch / t["median"],
-        "call_ms": t["median"] * 1e3,
-        "repeats": t["repeats"],
-    }
-
-
-def calibration_ms(device: str | torch.device = "cpu") -> float:
-    """Median time (ms) of ``x * x + x`` on 2^19 floats: the contention probe run before and after each suite.
-
-    The result goes to a preallocated tensor: an allocating ``x * x + x`` would time the memory allocator
-    (a fresh process pays page faults for every 2 MB result, a process that has run a suite does not).
-    """
-    x = torch.rand(1 << 19, generator=torch.Generator().manual_seed(0)).to(device)
-    y = torch.empty_like(x)
-
-    def probe() -> None:
-        torch.mul(x, x, out=y)
-        y.add_(x)
-
-    return time_fn(probe, repeats=15, warmup=3, device=device)["median"] * 1e3
-
-
 # ---------------------------------------------------------------------------------------------- machine
 def _git(*args: str) -> str | None:
     try:
@@ -189,8 +111,6 @@ def machine_info(device: str | torch.device | None = None) -> dict[str, object]:
     changes; ``cores`` counts the machine's CPUs, ``cores_usable`` those this process may run on. With
     ``device``, its name is recorded too.
     """
-    from torchhand import __version__
-
     status = _git("status", "--porcelain", "--untracked-files=no")
     try:
         usable = len(os.sched_getaffinity(0))
@@ -234,14 +154,6 @@ def print_table(rows: list[dict], columns: list[str], title: str | None = None) 
         print("  ".join(v.ljust(w) for v, w in zip(row, widths)))
 
 
-def print_targets(targets: dict, title: str = "targets") -> None:
-    """Print ``{name: True | False | None | str}`` as met / NOT met / not measured (a string as it is)."""
-    print(f"\n{title}:")
-    for k, v in targets.items():
-        word = v if isinstance(v, str) else {True: "met", False: "NOT met", None: "not measured"}[v]
-        print(f"  {k}: {word}")
-
-
 def _fmt(v) -> str:
     if v is None:
         return "-"
@@ -272,3 +184,72 @@ def write_json(path: str | os.PathLike, payload: dict) -> Path:
     body = payload if "machine" in payload else {"machine": machine_info(), **payload}
     atomic_write_text(path, json.dumps(jsonable(body), indent=2, allow_nan=False) + "\n")
     return Path(path)
+
+
+# ---------------------------------------------------------------------------------------------- torchrun
+@dataclass
+class Place:
+    """A process's place in the job: ``world_size`` processes, this one's ``rank`` and ``local_rank`` (on its
+    machine), and whether :func:`setup_distributed` created the process group (and :func:`teardown_distributed`
+    must destroy it)."""
+
+    world_size: int = 1
+    rank: int = 0
+    local_rank: int = 0
+    initialized_here: bool = False
+
+
+def place_from_env() -> Place:
+    """The place torchrun gives this process (one process of one when not under torchrun)."""
+    ws = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    if ws <= 1:
+        return Place()
+    return Place(ws, int(os.environ.get("RANK", "0")), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def setup_distributed(device: str) -> tuple[Place, str]:
+    """Join the process group under torchrun; returns the process's place and the device it computes on
+    (``device`` itself, or ``cuda:LOCAL_RANK`` for a CUDA device under torchrun)."""
+    place = place_from_env()
+    if place.world_size == 1:
+        return place, device
+    import torch.distributed as dist
+
+    cuda = torch.device(device).type == "cuda"
+    if cuda:
+        device = f"cuda:{place.local_rank}"
+        torch.cuda.set_device(device)
+    if not dist.is_initialized():
+        kwargs = {"device_id": torch.device(device)} if cuda else {}
+        dist.init_process_group("nccl" if cuda else "gloo", **kwargs)
+        place.initialized_here = True
+    return place, device
+
+
+def shard(items: list[Any], place: Place) -> list[tuple[int, Any]]:
+    """This process's share of ``items`` with their indices: those whose index ``i`` has
+    ``i % world_size == rank`` (round robin, so the processes get sequences of mixed lengths)."""
+    return [(i, x) for i, x in enumerate(items) if i % place.world_size == place.rank]
+
+
+def all_gather(place: Place, obj: Any) -> list[Any]:
+    """Every process's ``obj`` (picklable), in rank order, on every process (``[obj]`` for one process)."""
+    if place.world_size == 1:
+        return [obj]
+    import torch.distributed as dist
+
+    gathered: list[Any] = [None] * place.world_size
+    dist.all_gather_object(gathered, obj)
+    return gathered
+
+
+def teardown_distributed(place: Place) -> None:
+    """Wait for every process, then leave the process group if :func:`setup_distributed` joined it."""
+    if not place.initialized_here:
+        return
+    import torch.distributed as dist
+
+    try:
+        dist.barrier()
+    finally:
+        dist.destroy_process_group()

@@ -1,10 +1,10 @@
 """What a benchmark suite is: a config dataclass, a function config -> JSON-ready dict, and its tables.
 
-Every suite module (:mod:`~torchhand.bench.model`, :mod:`~torchhand.bench.observe`, :mod:`~torchhand.bench.ecm`,
-:mod:`~torchhand.bench.accuracy`, :mod:`~torchhand.bench.baseline`, :mod:`~torchhand.bench.startup`,
-:mod:`~torchhand.bench.prior`) defines a
+Every suite module (:mod:`~benchmarks.model`, :mod:`~benchmarks.observe`, :mod:`~benchmarks.ecm`,
+:mod:`~benchmarks.accuracy`, :mod:`~benchmarks.baseline`, :mod:`~benchmarks.startup`,
+:mod:`~benchmarks.prior`) defines a
 subclass of :class:`SuiteConfig`, a ``run(config) -> dict`` and a ``show(result)`` that prints its tables, and
-registers them as a :class:`Suite`. :mod:`torchhand.bench.runner` runs suites with the contention calibration
+registers them as a :class:`Suite`. :mod:`benchmarks.runner` runs suites with the contention calibration
 around each and writes one JSON file.
 """
 
@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from torchhand.bench.timing import QUICK_TIMING, TimingConfig, check_device
+from benchmarks.timing import QUICK_TIMING, TimingConfig, check_device
 from torchhand.errors import TorchhandError
 
 __all__ = ["SuiteConfig", "Suite", "check_positive"]

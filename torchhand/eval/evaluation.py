@@ -28,9 +28,9 @@ renumber it, and it is tracked again.
 A file that cannot be read (:class:`~torchhand.errors.FileFormatError`, ``OSError``), cannot be carved, or lacks
 the ground truth needed (``/keypoints`` for the metrics, ``/pose`` for ``init="pose"``) is listed under
 ``"skipped"`` with the reason; if no file is left, :class:`EvaluationError` is raised. Files are loaded and
-carved by :func:`torchhand.pipeline.load_for_tracking`, the same path as ``torchhand track``'s.
+carved by :func:`torchhand.data.pipeline.load_for_tracking`, the same path as ``torchhand track``'s.
 
-Scale-out (:mod:`torchhand.eval.distributed`): under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) every
+Scale-out (:mod:`torchhand.runtime`): under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) every
 process tracks the sequences whose sorted index ``i`` has ``i % WORLD_SIZE == RANK`` (gloo on CPU; nccl on CUDA
 with ``cuda:LOCAL_RANK`` per process), the results are gathered on every rank and rank 0 alone writes the
 report, which is identical to a single process's up to the ``timing`` entries and ``processes``.
@@ -55,7 +55,6 @@ import torch
 
 from torchhand.errors import FileFormatError, TorchhandError, check_device, check_output
 from torchhand.estimate import ECMConfig
-from torchhand.eval import distributed
 from torchhand.eval.report import (
     REPORT_FORMAT,
     RESULTS_FOLDER,
@@ -66,6 +65,7 @@ from torchhand.eval.report import (
     sequence_name,
     write_report,
 )
+from torchhand.runtime import all_gather, machine_info, setup_distributed, shard, teardown_distributed
 
 __all__ = [
     "REPORT_FORMAT",
@@ -93,8 +93,8 @@ class EvalConfig:
         out: the report folder.
         method, outliers: the ECM M-step (``"exact"`` / ``"paper"``) and the uniform outlier component.
         init: start frame 0 from the ground-truth ``"pose"``, from the ground-truth ``"keypoints"`` (fitted), or
-            ``"auto"`` (no ground truth: :func:`torchhand.estimate.initialize.initialize`); None: per file, its
-            :func:`torchhand.pipeline.default_init` (a batch holds sequences of one start).
+            ``"auto"`` (no ground truth: :func:`torchhand.estimate.initialization.initialize`); None: per file, its
+            :func:`torchhand.data.pipeline.default_init` (a batch holds sequences of one start).
         recover: re-initialise frames judged lost (:func:`torchhand.estimate.track` ``recover``).
         velocity: start each frame from a constant-velocity prediction (else from the previous pose).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``; under torchrun with CUDA each rank uses ``cuda:LOCAL_RANK``.
@@ -102,7 +102,7 @@ class EvalConfig:
         batch_size: sequences per :func:`track` call (0: all of a process's sequences in one call).
         voxel_size: voxel edge (m) for carving files without ``/points`` from their silhouettes.
         hand, side, override_hand: the hand asked for (a hand file, ``"right"``/``"left"``); each file is tracked
-            with the hand it records unless ``override_hand`` (:func:`torchhand.pipeline.hand_for_file`).
+            with the hand it records unless ``override_hand`` (:func:`torchhand.data.pipeline.hand_for_file`).
         plots: write the PNG plots.
         failure_threshold: metres, see :func:`torchhand.eval.metrics.failure_rate`.
         resume: reuse the stored result of every sequence whose input file and settings match (module docstring).
@@ -192,8 +192,8 @@ def result_settings(config: EvalConfig) -> dict[str, object]:
     (SHA-256 of its URDF, or None), the side and ``override_hand``, the device type and the package version (the
     hand a file records is part of the file). Not the batch size, the plots or the failure threshold (the
     metrics are computed from the results every time)."""
-    from torchhand import __version__
-    from torchhand.pipeline import HandSpec
+    from torchhand.data.pipeline import HandSpec
+    from torchhand.version import __version__
 
     asked = HandSpec.load(config.hand, config.side or "right") if config.hand else None
     return {
@@ -221,8 +221,8 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
     Each result is a :class:`~torchhand.estimate.TrackResult` of one sequence (``S = 1``) on the CPU, cut to the
     sequence's length.
     """
+    from torchhand.data.pipeline import stack_inputs
     from torchhand.estimate import track
-    from torchhand.pipeline import stack_inputs
 
     dev = model.device
     points, mask, start = stack_inputs(items, items[0].init, dev, model.dtype)
@@ -307,7 +307,8 @@ def _stored_record(index: int, path: Path, identity: dict, settings: str, config
 
 
 def _hand_models(dtype: torch.dtype, device) -> Callable:
-    """``model_of(hand)``: the :class:`HandModel` of a :class:`~torchhand.pipeline.HandSpec`, built once per hand."""
+    """``model_of(hand)``: the :class:`HandModel` of a :class:`~torchhand.data.pipeline.HandSpec`, built once per
+    hand."""
     built: dict[str, object] = {}
 
     def model_of(hand):
@@ -322,8 +323,8 @@ def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) 
     """Load, track, store and collect the records of one process's sequences (in index order); a batch holds
     sequences of one hand (``model_of(hand)`` gives its model). Each sequence's result file is written as soon as
     its batch is tracked; with ``config.resume`` a sequence with a matching stored result is read, not tracked."""
+    from torchhand.data.pipeline import HandSpec, UnusableSequenceError, load_for_tracking
     from torchhand.data.result import write_result
-    from torchhand.pipeline import HandSpec, UnusableSequenceError, load_for_tracking
 
     records: list[Record] = []
     seconds = 0.0
@@ -411,13 +412,11 @@ def evaluate(config: EvalConfig) -> dict | None:
         FileNotFoundError: an input path does not exist. EvaluationError: no files, an empty folder, or no
         sequence could be evaluated (every file skipped).
     """
-    from torchhand.bench.timing import machine_info
-
     t_start = time.perf_counter()
     check_device(config.device)  # before any work, and before the report folder exists
     check_output(config.out, [*config.inputs, config.hand], folder=True, what="report folder")
     files = find_sequences(config.inputs)
-    place, device = distributed.setup(config.device)
+    place, device = setup_distributed(config.device)
     if place.rank == 0:  # while the evaluation runs, the folder holds no finished report (report.write_report)
         (Path(config.out) / "report.json").unlink(missing_ok=True)
     try:
@@ -428,7 +427,7 @@ def evaluate(config: EvalConfig) -> dict | None:
         seconds = 0.0
         try:
             local = EvalConfig(**{**asdict(config), "device": device})
-            records, seconds = _track_shard(_hand_models(dtype, device), distributed.shard(files, place), local)
+            records, seconds = _track_shard(_hand_models(dtype, device), shard(files, place), local)
         except Exception as e:  # under torchrun: report it to the other processes instead of leaving them waiting
             if place.world_size == 1:
                 raise
@@ -436,7 +435,7 @@ def evaluate(config: EvalConfig) -> dict | None:
         tracked = [r for r in records if isinstance(r, SequenceRecord) and not r.resumed]
         resumed = sum(isinstance(r, SequenceRecord) and r.resumed for r in records)
         mine = ProcessTiming(place.rank, device, len(tracked), sum(r.frames for r in tracked), seconds, resumed)
-        gathered = distributed.all_gather(place, (error, records, mine))
+        gathered = all_gather(place, (error, records, mine))
         if own_error is not None:
             raise own_error
         failed = [(rank, e) for rank, (e, _, _) in enumerate(gathered) if e]
@@ -463,4 +462,4 @@ def evaluate(config: EvalConfig) -> dict | None:
         report["timing"]["wall_seconds"] = time.perf_counter() - t_start
         return write_report(config.out, report, done, plots=config.plots)
     finally:
-        distributed.teardown(place)
+        teardown_distributed(place)

@@ -2,14 +2,14 @@
 
 Every number is measured side by side with the ground-truth start. Keypoint error = mean Euclidean distance over
 the 21 keypoints (:func:`torchhand.eval.metrics.mean_keypoint_error`). Float32 model, the tracker's default ECM
-settings, :class:`~torchhand.estimate.initialize.InitConfig` defaults.
+settings, :class:`~torchhand.estimate.initialization.InitConfig` defaults.
 
 Sections:
 
 1. ``single``: ``frames`` single frames, joints from the pose prior, orientation uniform over SO(3)
    (:meth:`torchhand.hand.prior.PosePrior.sample`), as filled-solid voxels and as ``hull_cameras``-camera visual
-   hulls (1 px dilation), at ``voxel_size``: :func:`~torchhand.estimate.initialize.initialize` (batches of
-   ``batch``) against :func:`~torchhand.estimate.ecm.ecm` from the true pose with the final stage's settings
+   hulls (1 px dilation), at ``voxel_size``: :func:`~torchhand.estimate.initialization.initialize` (batches of
+   ``batch``) against :func:`~torchhand.estimate.em.ecm` from the true pose with the final stage's settings
    (the same objective and tolerances; the error of the default tolerances is shown beside it); success = final
    error < ``success_mm``; the median distance between the two fits' keypoints over the successful frames.
 2. ``speed``: frames/s of :func:`initialize` at batch 1 and ``batch`` (filled solids; median of ``speed_repeats``
@@ -40,12 +40,12 @@ from typing import ClassVar
 
 import torch
 
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, print_table, print_targets, sync, timed_once
+from benchmarks.workloads import keypoint_error_mm
 from torchhand import so3
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, print_table, print_targets, sync, timed_once
-from torchhand.bench.workloads import keypoint_error_mm
-from torchhand.estimate.ecm import WIDE_BASIN, ECMConfig, ecm
-from torchhand.estimate.initialize import InitConfig, initialize, mirror_model
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm
+from torchhand.estimate.initialization import InitConfig, initialize, mirror_model
 from torchhand.estimate.tracker import track
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -366,7 +366,7 @@ def run(config: InitBenchConfig) -> dict:
     out["basin"] = rows
     out["basin_plot"] = None
     if config.out_dir is not None:
-        from torchhand.viz import plot_success
+        from torchhand.eval.plots import plot_success
 
         path = Path(config.out_dir) / f"bench_{dev.type}_init_basin.png"
         plot_success(

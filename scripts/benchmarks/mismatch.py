@@ -6,7 +6,7 @@ Two workloads, each seen by ``cameras`` cameras (:func:`~torchhand.observe.camer
 - ``fist``: the default (cylinder) hand closing into a fist in ``fist_closing`` frames, then holding it,
   ``fist_frames`` in all (:func:`~torchhand.hand.motions.fist_closing`);
 - ``realistic``: the realistic test hand (:mod:`torchhand.observe.realistic`: tapered capsules, a fleshy
-  rounded palm, smooth blends) on the skeleton of a scaled hand (:func:`~torchhand.bench.calibrate.scaled_hand`,
+  rounded palm, smooth blends) on the skeleton of a scaled hand (:func:`~benchmarks.calibrate.scaled_hand`,
   seed ``hand_seed``: every length and radius scaled by its own factor in ``1 +- spread``) doing the paper's wave
   of ``wave_frames`` frames. Its keypoints are that skeleton's.
 
@@ -38,11 +38,11 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.calibrate import scaled_hand
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, print_table, print_targets
+from benchmarks.calibrate import scaled_hand
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, print_table, print_targets
 from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
-from torchhand.estimate.ecm import ECMConfig, ecm
+from torchhand.estimate.em import ECMConfig, ecm
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import fist_closing, wave

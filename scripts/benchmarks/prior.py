@@ -21,8 +21,8 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, print_table, print_targets
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, measure, print_table, print_targets
 from torchhand.hand.model import HandModel
 from torchhand.hand.prior import OVERLAP_TOLERANCE, PosePrior, overlap
 from torchhand.layout import JOINT_NAMES, JOINTS, NUM_JOINTS
@@ -64,7 +64,7 @@ def _overlap_row(name: str, model: HandModel, poses: torch.Tensor) -> dict:
 
 def plot_joint_histograms(model: HandModel, poses: dict[str, torch.Tensor], path, bins: int = 40) -> Path:
     """Histograms of the 21 joint angles (degrees) of each ``{label: poses (N, 27)}`` set, one subplot each."""
-    from torchhand.viz import new_figure, save_figure
+    from torchhand.eval.plots import new_figure, save_figure
 
     lo = model.lower[JOINTS].detach().cpu().double().rad2deg()
     hi = model.upper[JOINTS].detach().cpu().double().rad2deg()

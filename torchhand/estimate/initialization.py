@@ -18,10 +18,10 @@ The fit runs in stages, each one batched call over all frames x hypotheses, cutt
 
 1. *screen*, on a fixed subsample of ``screen_voxels`` voxels per frame: every hypothesis is scored at its
    start by one E-step (:func:`score_hypotheses`: blurred segments, no Jacobians); the ``screen_keep`` best per
-   frame run ``screen_iters`` coarse ECM iterations (:func:`~torchhand.estimate.ecm.ecm`, extra variance
+   frame run ``screen_iters`` coarse ECM iterations (:func:`~torchhand.estimate.em.ecm`, extra variance
    ``screen_variance``, box outlier density);
 2. *refine*: the ``keep`` best (log-likelihood per voxel) run the coarse-to-fine ECM stages
-   (``ECMConfig.coarse_to_fine``, default :data:`~torchhand.estimate.ecm.WIDE_BASIN`) on ``refine_voxels``
+   (``ECMConfig.coarse_to_fine``, default :data:`~torchhand.estimate.em.WIDE_BASIN`) on ``refine_voxels``
    voxels;
 3. *final*: the ``finalists`` best run the final ECM stage (the given ``ECMConfig``) on all voxels, with tight
    tolerances; the best log-posterior (the final log-likelihood, minus ``prior_weight`` times the pose prior's
@@ -45,7 +45,7 @@ import torch
 
 from torchhand import so3
 from torchhand.errors import ModelError, ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.ecm import (
+from torchhand.estimate.em import (
     WIDE_BASIN,
     ECMConfig,
     ECMInfo,
@@ -158,7 +158,7 @@ class InitInfo:
         best: ``(B,)`` long, the winning hypothesis (index into H).
         side: per frame, ``"right"`` or ``"left"`` (the winning model's side).
         side_scores: ``{side: (B,)}`` the best score of each side tried.
-        ecm: the :class:`~torchhand.estimate.ecm.ECMInfo` of the winning fits ``(B, ...)``.
+        ecm: the :class:`~torchhand.estimate.em.ECMInfo` of the winning fits ``(B, ...)``.
     """
 
     starts: torch.Tensor

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchhand import viz
 from torchhand.errors import ShapeError
+from torchhand.eval import plots as viz
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -1,7 +1,7 @@
 """Suite ``observe``: silhouette rendering and shape-from-silhouette carving speed.
 
 Public API only; inputs built once on the CPU from fixed seeds and moved to the device; timed through
-:func:`torchhand.bench.timing.measure` (warm-up, CUDA sync inside the timed region, median and IQR, adaptive
+:func:`benchmarks.timing.measure` (warm-up, CUDA sync inside the timed region, median and IQR, adaptive
 repeats); reported per frame for a sweep of batch sizes.
 
 Workloads (``ObserveBenchConfig.workloads``):
@@ -23,8 +23,8 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, per_frame, print_table
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, measure, per_frame, print_table
 from torchhand.errors import TorchhandError
 from torchhand.hand.model import HandModel
 from torchhand.layout import DIGITS, PARAM_NAMES

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import print_table, print_targets
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import print_table, print_targets
 from torchhand.errors import TorchhandError
 
 __all__ = ["StartupBenchConfig", "LABELS", "commands", "heavy_modules", "run", "show", "SUITE"]

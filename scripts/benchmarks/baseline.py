@@ -1,7 +1,7 @@
 """Suite ``baseline``: ECM against what users write without this library, Adam on a Chamfer loss.
 
 The same hand (pytorch-kinematics forward kinematics through the model's chain adapter, plus the palm
-transform) is fitted to the same voxels (:func:`torchhand.bench.workloads.benchmark_frames`) from the same
+transform) is fitted to the same voxels (:func:`benchmarks.workloads.benchmark_frames`) from the same
 starting poses by :class:`torch.optim.Adam` on a symmetric Chamfer loss between points fixed in the segments'
 frames and the voxels (:class:`ChamferFit`). Keypoint error is recorded against wall time for both methods
 (ECM: :func:`ecm_curve`, median of timed calls capped at each iteration count; Adam: the clock runs during the
@@ -20,10 +20,10 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import check_device, measure, print_table, sync
-from torchhand.bench.workloads import Frames, RandomFrames, keypoint_error_mm
-from torchhand.estimate.ecm import ECMConfig, ecm
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import check_device, measure, print_table, sync
+from benchmarks.workloads import Frames, RandomFrames, keypoint_error_mm
+from torchhand.estimate.em import ECMConfig, ecm
 from torchhand.hand.kinematics import palm_transform
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, NUM_PARAMS, PALM_T, SEGMENT_NAMES
@@ -335,7 +335,7 @@ def adam_baseline(config: BaselineBenchConfig) -> dict:
 
 def plot_baseline(baseline: dict, path: str | Path) -> Path:
     """Keypoint error against wall time for ECM and every Adam run, log-log, with the target (atomic PNG)."""
-    from torchhand.viz import new_figure, save_figure
+    from torchhand.eval.plots import new_figure, save_figure
 
     fig = new_figure(6, 4)
     ax = fig.add_subplot(1, 1, 1)

@@ -9,7 +9,7 @@ palm coordinate by ``start_offset`` m).
   on the whole batch, frames per second, convergence and mean keypoint error; eager, and with the refiner's
   forward under ``torch.compile`` when ``compile_refiner`` (graph breaks allowed: the ECM loop's per-frame
   convergence and batch compaction are data-dependent), the compile time reported apart.
-- ``ecm_step``: one ECM iteration (:func:`~torchhand.estimate.ecm.ecm_step`: E-step, weight update, one damped
+- ``ecm_step``: one ECM iteration (:func:`~torchhand.estimate.em.ecm_step`: E-step, weight update, one damped
   Gauss-Newton step of the exact M-step) at ``step_batch`` frames, eager against ``torch.compile(fullgraph=True)``
   (value checks off), with the compile time; the two are timed in alternation (``rounds`` pairs, the speed-up is
   the median of the pairs' ratios; also the ratio of the two minima, the least disturbed calls), so a change of
@@ -29,10 +29,10 @@ from typing import ClassVar
 
 import torch
 
-from torchhand.bench.suite import Suite, SuiteConfig, check_positive
-from torchhand.bench.timing import TimingConfig, check_device, measure, print_table, print_targets, sync, timed_once
+from benchmarks.suite import Suite, SuiteConfig, check_positive
+from benchmarks.timing import TimingConfig, check_device, measure, print_table, print_targets, sync, timed_once
 from torchhand.errors import value_checks
-from torchhand.estimate.ecm import ECMConfig, ecm_step, initial_log_weights
+from torchhand.estimate.em import ECMConfig, ecm_step, initial_log_weights
 from torchhand.estimate.mixture import outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, PALM_R, PALM_T

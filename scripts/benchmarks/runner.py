@@ -1,7 +1,8 @@
 """Runs benchmark suites: the registry, the contention calibration around each suite, tables, one JSON file.
 
-``torchhand bench`` calls :func:`bench`; :func:`run_suites` runs any ``{name: config}``. The JSON file holds the
-machine record (:func:`torchhand.bench.timing.machine_info`) and, per suite, its config, its result, its wall
+``scripts/bench.py`` (and ``torchhand bench`` in a checkout) calls :func:`main`, which calls :func:`bench`;
+:func:`run_suites` runs any ``{name: config}``. The JSON file holds the
+machine record (:func:`benchmarks.timing.machine_info`) and, per suite, its config, its result, its wall
 time and the calibration before and after it::
 
     {"machine": {...}, "benchmark": "torchhand bench", "suites_run": [...], "device": ..., "quick": ...,
@@ -14,15 +15,17 @@ Without ``--suite``, ``torchhand bench`` runs what it always ran (:data:`DEFAULT
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
 
 import torch
 
-from torchhand.bench import (
+from benchmarks import (
     accuracy,
     baseline,
     calibrate,
@@ -36,11 +39,21 @@ from torchhand.bench import (
     refiner,
     startup,
 )
-from torchhand.bench.suite import Suite, SuiteConfig
-from torchhand.bench.timing import calibration_ms, check_device, machine_info, write_json
-from torchhand.errors import TorchhandError
+from benchmarks.suite import Suite, SuiteConfig
+from benchmarks.timing import calibration_ms, check_device, machine_info, write_json
+from torchhand.errors import TorchhandError, check_output
 
-__all__ = ["SUITES", "DEFAULT_RUN", "parse_suites", "suite_configs", "run_suites", "default_json_path", "bench"]
+__all__ = [
+    "SUITES",
+    "DEFAULT_RUN",
+    "parse_suites",
+    "suite_configs",
+    "run_suites",
+    "default_json_path",
+    "bench",
+    "build_parser",
+    "main",
+]
 
 #: every suite, in the order ``all`` runs them
 SUITES: dict[str, Suite] = {s.name: s for s in (model.SUITE, observe.SUITE, ecm.SUITE, accuracy.SUITE,
@@ -199,3 +212,39 @@ def bench(
     if json_path is None and out_dir is not None:
         json_path = default_json_path(suites, device, out_dir)
     return run_suites(configs, json_path, threads)
+
+
+def build_parser(prog: str = "python scripts/bench.py") -> argparse.ArgumentParser:
+    """The arguments of the benchmark entry point (``scripts/bench.py``, also ``torchhand bench`` in a checkout)."""
+    p = argparse.ArgumentParser(prog=prog, description="Run torchhand's benchmark suites: tables and JSON.")
+    p.add_argument(
+        "--suite",
+        metavar="NAMES",
+        help="comma-separated suites among " + ", ".join(SUITES) + ", or 'all' (default: carving, tracking and the "
+        "Adam baseline)",
+    )
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--quick", action="store_true", help="tiny settings (a smoke run of a few seconds)")
+    p.add_argument(
+        "--json", metavar="PATH", help="write the results here (default: DIR/bench_<device>.json, with --suite "
+        "DIR/bench_<suites>_<device>.json)"
+    )  # fmt: skip
+    p.add_argument("--out", metavar="DIR", default="out", help="folder of the JSON and the figures")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    return p
+
+
+def main(argv: list[str] | None = None, prog: str = "python scripts/bench.py") -> int:
+    """Parse ``argv`` and run :func:`bench`; a bad argument or input is one line on stderr and exit code 1 (2 for
+    a usage error, as argparse gives)."""
+    args = build_parser(prog).parse_args(argv)
+    try:
+        suites = parse_suites(args.suite)
+        check_device(args.device)
+        check_output(args.out, folder=True, what="--out")
+        check_output(args.json or default_json_path(suites, args.device, args.out), what="--json")
+        bench(suites, args.device, quick=args.quick, json_path=args.json, out_dir=args.out, threads=args.threads)
+    except (TorchhandError, OSError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    return 0
