@@ -32,8 +32,8 @@ def warn(args: argparse.Namespace, message: str) -> None:
 
 
 def check_voxel_size(value: float) -> None:
-    """``--voxel-size`` in the range :func:`torchhand.observe.voxels.check_voxel_size` accepts."""
-    from torchhand.observe.voxels import check_voxel_size as check
+    """``--voxel-size`` in the range :func:`torchhand.observe.grid.check_voxel_size` accepts."""
+    from torchhand.observe.grid import check_voxel_size as check
 
     check(value, "--voxel-size")
 

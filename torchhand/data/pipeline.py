@@ -39,8 +39,9 @@ from torchhand.errors import (
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape
 from torchhand.observe.cameras import Cameras
+from torchhand.observe.grid import check_voxel_size
 from torchhand.observe.simulate import SimulationConfig, simulate_observations, visual_hull
-from torchhand.observe.voxels import check_voxel_size, pad_stack
+from torchhand.observe.voxels import pad_stack
 
 __all__ = [
     "UnusableSequenceError",

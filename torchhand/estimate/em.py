@@ -1,9 +1,7 @@
 """The ECM loop: E-step, mixing-weight update, constrained M-step, per-element convergence.
 
-A fit runs in stages (the coarse-to-fine extra variances, then the final one), each to convergence. A stage's
-frames are a :class:`Frames` (the per-frame data, compacted with the batch) and a :class:`Stage` (the constants
-of all its frames); the exact loop iterates an :class:`ExactState` (the Levenberg-Marquardt state of
-:mod:`torchhand.solver` plus the mixing weights), the paper loop a :class:`StageResult`.
+A fit runs in stages (the coarse-to-fine extra variances, then the final one), each to convergence; the state
+the loops carry between iterations is :mod:`torchhand.estimate.stages`'s.
 """
 
 from __future__ import annotations
@@ -24,9 +22,10 @@ from torchhand.estimate.mixture import (
     voxel_features,
 )
 from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
+from torchhand.estimate.stages import ExactState, Frames, StageResult
 from torchhand.hand.model import HandModel, HandState, Jacobians, retract_pose
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
-from torchhand.solver import ECM_DAMPING, DampingPolicy, LMState, lm_start, lm_step, lm_update
+from torchhand.solver import ECM_DAMPING, DampingPolicy, lm_start, lm_step, lm_update
 
 __all__ = [
     "ECMConfig",
@@ -286,62 +285,6 @@ class Stage:
 
 
 @dataclass
-class Frames:
-    """The data of a batch of frames, fixed during a stage (centred: see :func:`ecm`).
-
-    Attributes:
-        features: ``(B, N, 10)`` the voxels' :func:`~torchhand.estimate.mixture.voxel_features`.
-        mask: ``(B, N)`` bool, the valid voxels.
-        prior_pose: ``(B, 27)`` the frames' starting poses, where the joint prior pulls.
-        n_valid: ``(B,)`` the number of valid voxels.
-        outlier_log: ``(B,)`` the outlier component's log-density in this stage (None without the component).
-    """
-
-    features: torch.Tensor
-    mask: torch.Tensor
-    prior_pose: torch.Tensor
-    n_valid: torch.Tensor
-    outlier_log: torch.Tensor | None = None
-
-    def select(self, keep: torch.Tensor) -> Frames:
-        """The frames ``keep`` (indices or a bool mask over the batch)."""
-        return Frames(**{f.name: _index(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
-
-
-@dataclass
-class StageResult:
-    """A stage's outcome per frame: pose ``(B, 27)``, log_weights ``(B, K)``, loglik ``(B,)`` (of the accepted
-    pose's E-step), iterations ``(B,)``, converged ``(B,)``."""
-
-    pose: torch.Tensor
-    log_weights: torch.Tensor
-    loglik: torch.Tensor
-    iterations: torch.Tensor
-    converged: torch.Tensor
-
-
-@dataclass
-class ExactState:
-    """The exact loop's iteration state.
-
-    Attributes:
-        lm: the Levenberg-Marquardt state over the poses ``(B, 27)``; its cost is minus the observed-data
-            log-posterior (log-likelihood plus joint prior), its cache the exact M-step objective linearised at
-            the accepted pose.
-        log_weights: ``(B, K)`` the mixing weights that the accepted pose's E-step gives.
-        loglik: ``(B,)`` the accepted pose's log-likelihood.
-    """
-
-    lm: LMState
-    log_weights: torch.Tensor
-    loglik: torch.Tensor
-
-    def select(self, keep: torch.Tensor) -> ExactState:
-        """The state of the frames ``keep``."""
-        return ExactState(self.lm.select(keep), self.log_weights[keep], self.loglik[keep])
-
-
-@dataclass
 class _EStep:
     """What one E-step at a pose gives: the kinematics, log-likelihood ``(B,)``, sufficient statistics, the joint
     prior's weights ``(B, 21)`` and the updated log mixing weights ``(B, K)``."""
@@ -351,10 +294,6 @@ class _EStep:
     stats: Statistics
     prior_weights: torch.Tensor
     log_weights: torch.Tensor
-
-
-def _index(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
-    return None if t is None else t[keep]
 
 
 def _stages(

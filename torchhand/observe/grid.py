@@ -20,7 +20,23 @@ import torch.nn.functional as F
 from torchhand.errors import DTypeError, ObservationError, ShapeError, TorchhandError, check_shape, check_tensor
 from torchhand.observe.cameras import Cameras
 
-__all__ = ["Grid", "binary_silhouettes", "check_min_cameras"]
+__all__ = ["MAX_VOXEL_SIZE", "check_voxel_size", "Grid", "binary_silhouettes", "check_min_cameras"]
+
+
+#: the largest voxel edge (m) that still resolves a hand: a finger is about 0.02 m thick
+MAX_VOXEL_SIZE = 0.02
+
+
+def check_voxel_size(voxel_size: float, name: str = "voxel_size") -> float:
+    """``voxel_size`` as a float; :class:`~torchhand.errors.TorchhandError` unless in ``(0, MAX_VOXEL_SIZE]``
+    (a larger voxel makes a hand of a handful of voxels)."""
+    ok = isinstance(voxel_size, int | float) and not isinstance(voxel_size, bool)
+    if not ok or not 0 < voxel_size <= MAX_VOXEL_SIZE:
+        raise TorchhandError(
+            f"{name}: expected a voxel edge in (0, {MAX_VOXEL_SIZE}] m (a finger is about 0.02 m thick), "
+            f"got {voxel_size!r}"
+        )
+    return float(voxel_size)
 
 
 @dataclass

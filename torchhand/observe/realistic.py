@@ -46,7 +46,7 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_PARAMS
 from torchhand.observe import voxels as _voxels
 from torchhand.observe.cameras import Cameras
-from torchhand.observe.voxels import check_voxel_size
+from torchhand.observe.grid import check_voxel_size
 
 __all__ = [
     "TAPER_START",

@@ -19,9 +19,8 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
 from torchhand.observe import morphology, render, voxels
 from torchhand.observe.cameras import Cameras, check_visibility, default_rig
-from torchhand.observe.grid import Grid
+from torchhand.observe.grid import Grid, check_voxel_size
 from torchhand.observe.sfs import ProjectionCache, carve, occupancy_to_points
-from torchhand.observe.voxels import check_voxel_size
 
 __all__ = [
     "HAND_MODELS",

@@ -40,8 +40,6 @@ from torchhand.errors import (
 )
 
 __all__ = [
-    "MAX_VOXEL_SIZE",
-    "check_voxel_size",
     "pad_stack",
     "masked_bounds",
     "fill_cylinders",
@@ -51,22 +49,6 @@ __all__ = [
     "segment_moments",
     "cylinder_moments",
 ]
-
-
-#: the largest voxel edge (m) that still resolves a hand: a finger is about 0.02 m thick
-MAX_VOXEL_SIZE = 0.02
-
-
-def check_voxel_size(voxel_size: float, name: str = "voxel_size") -> float:
-    """``voxel_size`` as a float; :class:`~torchhand.errors.TorchhandError` unless in ``(0, MAX_VOXEL_SIZE]``
-    (a larger voxel makes a hand of a handful of voxels)."""
-    ok = isinstance(voxel_size, int | float) and not isinstance(voxel_size, bool)
-    if not ok or not 0 < voxel_size <= MAX_VOXEL_SIZE:
-        raise TorchhandError(
-            f"{name}: expected a voxel edge in (0, {MAX_VOXEL_SIZE}] m (a finger is about 0.02 m thick), "
-            f"got {voxel_size!r}"
-        )
-    return float(voxel_size)
 
 
 def pad_stack(
