@@ -1,12 +1,27 @@
-"""The README's Python examples run as written and print what they claim."""
+"""The README and the docs pages: their Python examples run as written and print what they claim; the README is
+the short front door and every link of it and of the docs resolves."""
 
 import re
 from pathlib import Path
 
 import pytest
 
-README = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-EXAMPLES = dict(re.findall(r"<!-- example: (\w+) -->\n```python\n(.*?)```", README, flags=re.S))
+ROOT = Path(__file__).resolve().parent.parent
+PAGES = {"README": ROOT / "README.md", **{f"docs/{p.stem}": p for p in sorted((ROOT / "docs").glob("*.md"))}}
+EXAMPLE = re.compile(r"<!-- example: ([\w-]+) -->\n```python\n(.*?)```", flags=re.S)
+
+
+def _examples() -> dict[str, tuple[str, str]]:
+    """``{name: (page, code)}`` of every marked example of every page; a name is used once over all pages."""
+    out: dict[str, tuple[str, str]] = {}
+    for page, path in PAGES.items():
+        for name, code in EXAMPLE.findall(path.read_text()):
+            assert name not in out, f"example {name!r} is in both {out[name][0]} and {page}"
+            out[name] = (page, code)
+    return out
+
+
+EXAMPLES = _examples()
 
 # what each example prints, and the bound its number must stay below: a new example needs an entry here
 CHECKS = {
@@ -23,18 +38,54 @@ CHECKS = {
 }
 
 
-def test_readme_has_examples():
+def test_every_page_example_is_checked():
     assert {"api", "files", "model", "labels"} <= EXAMPLES.keys()
+    assert EXAMPLES["api"][0] == "README"  # the front door shows the API
+    unchecked = [n for n in EXAMPLES if n not in CHECKS]
+    assert not unchecked, f"examples without an entry in CHECKS (what they print): {unchecked}"
 
 
 @pytest.mark.parametrize("name", sorted(EXAMPLES))
-def test_readme_example_runs(name, capsys, tmp_path, monkeypatch):
+def test_page_example_runs(name, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # examples that write files write them here
-    exec(compile(EXAMPLES[name], f"README:{name}", "exec"), {})
+    page, code = EXAMPLES[name]
+    exec(compile(code, f"{page}:{name}", "exec"), {})
     out = capsys.readouterr().out
-    assert name in CHECKS, f"README example {name!r}: say in CHECKS what it prints"
     for key in [k for k in CHECKS if k == name or k.startswith(f"{name}-")]:  # "api-refiner": a second line
         pattern, bound = CHECKS[key]
         found = re.search(pattern, out, flags=re.M)
-        assert found, f"README example {name!r} printed {out!r}"
+        assert found, f"{page} example {name!r} printed {out!r}"
         assert float(found.group(1)) < bound
+
+
+def test_readme_is_the_short_front_door():
+    text = PAGES["README"].read_text()
+    assert len(text.splitlines()) <= 250
+    lines = text.splitlines()
+    quick = lines.index("## Quick start")
+    assert "bash scripts/setup.sh && .venv/bin/torchhand demo" in "\n".join(lines[quick : quick + 10])
+    assert '.venv/bin/python -m pytest -m "not slow" -q' in "\n".join(lines[quick : quick + 15])
+    headings = [ln for ln in lines if ln.startswith("## ")]
+    assert headings.index("## Python API") <= 3  # the API comes second or third, not eighth
+    linked = set(re.findall(r"\]\((docs/[\w-]+\.md)\)", text))
+    assert len(linked) >= 3
+    assert "](docs/viewer.png)" in text
+
+
+@pytest.mark.parametrize("page", sorted(PAGES))
+def test_links_resolve(page):
+    """Every relative link and image of a page names a file that exists (anchors and web links aside)."""
+    path = PAGES[page]
+    missing = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", path.read_text()):
+        if "://" in target or target.startswith("#"):
+            continue
+        if not (path.parent / target.split("#")[0]).exists():
+            missing.append(target)
+    assert not missing, f"{page}: links to missing files {missing}"
+
+
+def test_every_docs_page_is_reachable_from_the_readme():
+    readme = PAGES["README"].read_text()
+    unlinked = [p for p in PAGES if p.startswith("docs/") and f"]({p}.md)" not in readme]
+    assert not unlinked, f"docs pages the README does not link: {unlinked}"
