@@ -12,8 +12,9 @@ from torchhand.errors import (
     TorchhandError,
     TorchhandWarning,
 )
-from torchhand.hand.model import HandModel, retract_pose
+from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape
+from torchhand.hand.state import retract_pose
 
 from .conftest import random_poses
 

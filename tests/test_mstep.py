@@ -10,7 +10,7 @@ from torchhand.estimate.mstep import (
     rotation_candidates,
     segment_shape,
 )
-from torchhand.hand.model import retract_pose
+from torchhand.hand.state import retract_pose
 from torchhand.layout import JOINTS, NUM_JOINTS, NUM_PARAMS, NUM_SEGMENTS
 from torchhand.so3 import exp
 

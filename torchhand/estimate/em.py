@@ -23,7 +23,8 @@ from torchhand.estimate.mixture import (
 )
 from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
 from torchhand.estimate.stages import ExactState, Frames, StageResult
-from torchhand.hand.model import HandModel, HandState, Jacobians, retract_pose
+from torchhand.hand.model import HandModel
+from torchhand.hand.state import HandState, Jacobians, retract_pose
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
 from torchhand.solver import ECM_DAMPING, DampingPolicy, lm_start, lm_step, lm_update
 

@@ -21,7 +21,8 @@ import itertools
 import torch
 
 from torchhand.estimate.mixture import Statistics
-from torchhand.hand.model import HandModel, retract_pose
+from torchhand.hand.model import HandModel
+from torchhand.hand.state import retract_pose
 from torchhand.layout import JOINTS, NUM_JOINTS, NUM_PARAMS
 from torchhand.so3 import skew
 from torchhand.solver import SolverInfo, gauss_newton

@@ -4,35 +4,26 @@ Pose layout ``(..., 27)`` (:mod:`torchhand.layout`): palm centre ``c`` (3, metre
 ``omega`` (3, axis-angle, world), then the 21 joint angles (radians) in URDF order
 (:data:`torchhand.layout.JOINT_NAMES`).
 
-``HandModel.forward(pose)`` (so ``model(pose)``) returns a :class:`HandState`, smplx-style; the convenience
-methods (:meth:`~HandModel.keypoints`, :meth:`~HandModel.gaussians`, ...) pick one field of it.
+``HandModel.forward(pose)`` (so ``model(pose)``) returns a :class:`~torchhand.hand.state.HandState`, smplx-style;
+the convenience methods (:meth:`~HandModel.keypoints`, :meth:`~HandModel.gaussians`, ...) pick one field of it.
+The inverse kinematics (:meth:`~HandModel.fit_keypoints`, ...) are the functions of :mod:`torchhand.hand.ik`.
 """
 
 from __future__ import annotations
 
-import math
 import os
-import warnings
-from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Literal
+from typing import get_args
 
 import numpy as np
 import torch
 from torch import nn
 
-from torchhand import so3
-from torchhand.errors import (
-    DTypeError,
-    ModelError,
-    TorchhandError,
-    TorchhandWarning,
-    check_same_device,
-    check_tensor,
-    value_checks_enabled,
-)
+from torchhand.errors import DTypeError, ModelError, TorchhandError, check_same_device, check_tensor
+from torchhand.hand import ik
 from torchhand.hand.kinematics import moving_joint_table, palm_transform, point_jacobian
-from torchhand.hand.shape import HandShape, shape_geometry
+from torchhand.hand.shape import HandShape
+from torchhand.hand.state import HandGeometry, HandState, Jacobians, cylinder_geometry, principal_axes
 from torchhand.hand.urdf import BACKENDS, HandDescription, parse_urdf
 from torchhand.layout import (
     JOINT_NAMES,
@@ -43,99 +34,16 @@ from torchhand.layout import (
     NUM_KEYPOINTS,
     NUM_PARAMS,
     NUM_SEGMENTS,
-    PALM,
-    PALM_KEYPOINTS,
     PALM_R,
     PALM_T,
     PARAM_NAMES,
     SEGMENT_NAMES,
 )
-from torchhand.solver import SolverInfo, gauss_newton
+from torchhand.solver import SolverInfo
 
-__all__ = ["HandGeometry", "HandModel", "HandState", "Jacobians", "PARAM_NAMES", "retract_pose"]
+__all__ = ["HandModel"]
 
-#: what :meth:`HandModel.state` differentiates: nothing, the keypoints, the segments (means and rotations,
-#: what the estimator needs) or all of them
-Jacobians = Literal["none", "keypoints", "segments", "all"]
-_JACOBIANS = ("none", "keypoints", "segments", "all")
-
-
-#: :meth:`HandModel.fit_keypoints` compacts its batch once fewer than this fraction of it is still iterating
-IK_COMPACT_FRACTION = 0.5
-
-#: the bone-length ratios (keypoints over model) :meth:`HandModel.fit_keypoints` accepts
-KEYPOINT_SCALE_RANGE = (0.5, 2.0)
-
-
-def _bones() -> tuple[list[int], list[int]]:
-    """The 20 bones no pose changes, as keypoint index pairs: the wrist to each digit's first keypoint, then
-    along each digit."""
-    a, b = [], []
-    for first in range(1, NUM_KEYPOINTS, 4):
-        chain = [0, first, first + 1, first + 2, first + 3]
-        a += chain[:-1]
-        b += chain[1:]
-    return a, b
-
-
-_BONES = _bones()
-
-
-def _thumb_offset(keypoints: torch.Tensor) -> torch.Tensor:
-    """The signed distances ``(...)`` of the thumb's CMC and MCP keypoints from the palm plane (wrist, index
-    MCP, little MCP; normal ``(index - wrist) x (little - wrist)``), summed."""
-    wrist = keypoints[..., 0, :]
-    n = torch.linalg.cross(keypoints[..., 5, :] - wrist, keypoints[..., 17, :] - wrist)
-    n = n / n.norm(dim=-1, keepdim=True)
-    return (n[..., None, :] * (keypoints[..., 1:3, :] - wrist[..., None, :])).sum((-1, -2))
-
-
-def _report(n: int, total: int, message: str) -> None:
-    """A failed input check on ``n`` of ``total`` sets: an error when it is most of them, else a warning."""
-    if 2 * n > total:
-        raise ModelError(message)
-    warnings.warn(f"{message}; all sets are fitted", TorchhandWarning, stacklevel=4)
-
-
-def retract_pose(pose: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """Apply an increment ``delta (..., 27)`` to ``pose (..., 27)``; the palm rotation on the manifold.
-
-    ``R <- R exp(delta[3:6])`` (a local increment), translation and joints add.
-    """
-    out = pose + delta
-    rotation = so3.compose_local(pose[..., PALM_R], delta[..., PALM_R])
-    return torch.cat([out[..., PALM_T], rotation, out[..., JOINTS]], -1)
-
-
-@dataclass
-class HandState:
-    """Everything forward kinematics gives for poses ``(..., 27)``; every field keeps the poses' leading dims.
-
-    Attributes:
-        T_world_segment: ``(..., 16, 4, 4)``. means: ``(..., 16, 3)``. covariances: ``(..., 16, 3, 3)``
-        (``None`` with ``jacobians="segments"``: the estimator builds its precisions from the rotations).
-        keypoints: ``(..., 21, 3)``.
-        J_means: ``(..., 16, 3, 27)``, J_rotations: ``(..., 16, 3, 27)`` (world angular velocity per
-        parameter), J_keypoints: ``(..., 21, 3, 27)``; ``None`` unless asked for.
-    """
-
-    T_world_segment: torch.Tensor
-    means: torch.Tensor
-    covariances: torch.Tensor | None
-    keypoints: torch.Tensor
-    J_means: torch.Tensor | None = None
-    J_rotations: torch.Tensor | None = None
-    J_keypoints: torch.Tensor | None = None
-
-    def reshape(self, *lead: int) -> HandState:
-        """The same state with the leading (batch) dims reshaped to ``lead``."""
-        tails = {"T_world_segment": 3, "means": 2, "covariances": 3, "keypoints": 2}
-        out = {}
-        for f in fields(self):
-            v = getattr(self, f.name)
-            n = tails.get(f.name, 3)
-            out[f.name] = None if v is None else v.reshape(*lead, *v.shape[v.dim() - n :])
-        return HandState(**out)
+_JACOBIANS = get_args(Jacobians)
 
 
 #: the tensors that define a hand's shape, persistent in the state_dict (a learnable-shape model derives them
@@ -154,61 +62,6 @@ _PRINCIPAL = ("segment_variances", "segment_axes_local")
 _STATE_FORMAT = "torchhand.hand"
 
 
-@dataclass
-class HandGeometry:
-    """The shape-derived tensors the kinematics use (differentiable in ``shape_vector`` for a learnable shape).
-
-    Attributes:
-        chain_offsets: ``(F, 4, 4)`` the fixed transform of each chain frame in its parent's (the joint origins).
-        segment_volumes: ``(16,)``. segment_means_local: ``(16, 3)``. segment_covariances_local:
-        ``(16, 3, 3)`` (the moments of each segment's uniformly filled solids, in the segment frame).
-        cylinder_ends_local: ``(P, 2, 3)`` start and end of each solid cylinder in its segment frame.
-        cylinder_radius: ``(P,)``.
-    """
-
-    chain_offsets: torch.Tensor
-    segment_volumes: torch.Tensor
-    segment_means_local: torch.Tensor
-    segment_covariances_local: torch.Tensor
-    cylinder_ends_local: torch.Tensor
-    cylinder_radius: torch.Tensor
-
-
-def _cylinder_geometry(
-    vector: torch.Tensor, side: str, frame_names: tuple[str, ...], index: torch.Tensor
-) -> HandGeometry:
-    """:class:`HandGeometry` of a shape vector ``(52,)`` by :func:`~torchhand.hand.shape.shape_geometry`: the
-    moments of each segment's cylinders combined by volume, as :meth:`HandDescription.segment_moments` does.
-    ``index (P,)``: the segment of each cylinder (the model's ``cylinder_segment``, on the vector's device)."""
-    offsets, cylinders = shape_geometry(vector, side)
-    eye4 = torch.eye(4, dtype=vector.dtype, device=vector.device)
-    chain_offsets = torch.stack([offsets.get(name, eye4) for name in frame_names])
-    centre = torch.stack([c[1] for c in cylinders])  # (P, 3)
-    R = torch.stack([c[2] for c in cylinders])  # (P, 3, 3)
-    radius = torch.stack([c[3] for c in cylinders])  # (P,)
-    length = torch.stack([c[4] for c in cylinders])
-    vol = math.pi * radius * radius * length
-    local = torch.diag_embed(torch.stack([radius * radius / 4, radius * radius / 4, length * length / 12], -1))
-    C = R @ local @ R.transpose(-1, -2)
-    zeros = vector.new_zeros(NUM_SEGMENTS)
-    volume = zeros.index_add(0, index, vol)
-    mean = vector.new_zeros(NUM_SEGMENTS, 3).index_add(0, index, vol[:, None] * centre) / volume[:, None]
-    second = C + centre[:, :, None] * centre[:, None, :]
-    second = vector.new_zeros(NUM_SEGMENTS, 3, 3).index_add(0, index, vol[:, None, None] * second)
-    cov = second / volume[:, None, None] - mean[:, :, None] * mean[:, None, :]
-    half = R[..., 2] * (length / 2)[:, None]
-    ends = torch.stack([centre - half, centre + half], 1)
-    return HandGeometry(chain_offsets, volume, mean, 0.5 * (cov + cov.transpose(-1, -2)), ends, radius)
-
-
-def _principal_axes(cov: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ascending variances ``(16, 3)`` and principal axes ``(16, 3, 3)`` (columns, proper rotations) of segment
-    covariances ``(16, 3, 3)``, decomposed in float64 on the CPU and cast back (no gradient)."""
-    variances, U = torch.linalg.eigh(cov.detach().double().cpu())
-    U[:, :, 2] *= torch.linalg.det(U).sign()[:, None]
-    return variances.to(cov.device, cov.dtype), U.to(cov.device, cov.dtype)
-
-
 class HandModel(nn.Module):
     """The articulated hand: kinematics, segment Gaussians, keypoints, Jacobians and inverse kinematics.
 
@@ -218,11 +71,12 @@ class HandModel(nn.Module):
 
     **A real module.** The hand is in the ``state_dict``: the tensors the kinematics use (``chain_offsets``,
     ``segment_volumes``, ``segment_means_local``, ``segment_covariances_local``, ``cylinder_ends_local``,
-    ``cylinder_radius``; see :class:`HandGeometry`), the joint ``axes`` and limits ``lower``/``upper``,
-    ``shape_vector`` (the :meth:`HandShape.to_vector` of a hand built from a shape) and an extra state (side,
-    name, the chain's frames and parents, the URDF text). ``load_state_dict`` of another hand's state_dict
-    makes this model that hand (derived tensors, the chain and :attr:`description` follow); one of the other
-    side, another topology or with tensors of other sizes raises :class:`~torchhand.errors.ModelError`.
+    ``cylinder_radius``; see :class:`~torchhand.hand.state.HandGeometry`), the joint ``axes`` and limits
+    ``lower``/``upper``, ``shape_vector`` (the :meth:`HandShape.to_vector` of a hand built from a shape) and an
+    extra state (side, name, the chain's frames and parents, the URDF text). ``load_state_dict`` of another
+    hand's state_dict makes this model that hand (derived tensors, the chain and :attr:`description` follow);
+    one of the other side, another topology or with tensors of other sizes raises
+    :class:`~torchhand.errors.ModelError`.
     ``torch.save(model.state_dict())`` loads back with ``torch.load(..., weights_only=True)``.
 
     **A learnable shape.** ``HandModel(learnable_shape=True)`` (or ``from_shape(shape, learnable_shape=True)``)
@@ -394,7 +248,7 @@ class HandModel(nn.Module):
 
         Decomposed in float64 from the covariances as the model's dtype holds them, then cast to that dtype.
         """
-        self.segment_variances, self.segment_axes_local = _principal_axes(self.segment_covariances_local)
+        self.segment_variances, self.segment_axes_local = principal_axes(self.segment_covariances_local)
 
     # ------------------------------------------------------------------ the shape
     def __getattr__(self, name: str):
@@ -414,15 +268,15 @@ class HandModel(nn.Module):
         cached = self.__dict__.get("_principal_cache")
         if cached is None or cached[0] != key:
             with torch.no_grad():
-                cached = (key, _principal_axes(self.geometry().segment_covariances_local))
+                cached = (key, principal_axes(self.geometry().segment_covariances_local))
             self.__dict__["_principal_cache"] = cached
         return cached[1]
 
     def geometry(self) -> HandGeometry:
-        """The shape tensors the kinematics use (:class:`HandGeometry`): the buffers, or for a learnable shape
-        computed from ``shape_vector`` (differentiable in it)."""
+        """The shape tensors the kinematics use (:class:`~torchhand.hand.state.HandGeometry`): the buffers, or
+        for a learnable shape computed from ``shape_vector`` (differentiable in it)."""
         if self.learnable_shape:
-            return _cylinder_geometry(self.shape_vector, self.side, self.chain.frame_names, self.cylinder_segment)
+            return cylinder_geometry(self.shape_vector, self.side, self.chain.frame_names, self.cylinder_segment)
         return HandGeometry(*(self._buffers[n] for n in _SHAPE_TENSORS))
 
     def hand_shape(self) -> HandShape | None:
@@ -551,7 +405,7 @@ class HandModel(nn.Module):
 
     # ------------------------------------------------------------------ kinematics
     def forward(self, pose: torch.Tensor, jacobians: Jacobians = "none") -> HandState:
-        """Forward kinematics of poses ``(..., 27)``: the :class:`HandState` (see :meth:`state`)."""
+        """Forward kinematics of poses ``(..., 27)``: a :class:`~torchhand.hand.state.HandState` (:meth:`state`)."""
         return self.state(pose, jacobians)
 
     def state(
@@ -572,7 +426,7 @@ class HandModel(nn.Module):
                 differentiated by plain autograd, to any order.
 
         Returns:
-            A :class:`HandState` whose fields keep the poses' leading dims.
+            A :class:`~torchhand.hand.state.HandState` whose fields keep the poses' leading dims.
         """
         if jacobians not in _JACOBIANS:
             raise TorchhandError(f"jacobians: expected one of {_JACOBIANS}, got {jacobians!r}")
@@ -666,65 +520,17 @@ class HandModel(nn.Module):
         ends = (T[..., None, :3, :3] @ self.cylinder_ends_local[..., None]).squeeze(-1) + T[..., None, :3, 3]
         return ends[..., 0, :], ends[..., 1, :], self.cylinder_radius, self.cylinder_segment
 
-    # ------------------------------------------------------------------ inverse kinematics
+    # ------------------------------------------------------------------ inverse kinematics (torchhand.hand.ik)
     def place_palm(self, keypoints: torch.Tensor, pose: torch.Tensor | None = None) -> torch.Tensor:
-        """Pose ``(B, 27)`` whose palm is rigidly aligned (Kabsch) to the palm keypoints of ``(B, 21, 3)``.
-
-        Joint angles come from ``pose`` (default: the rest pose) and are kept.
-        """
-        B = keypoints.shape[0]
-        pose = self.rest_pose(B) if pose is None else pose.clone()
-        zero_palm = torch.cat([torch.zeros_like(pose[:, PALM]), pose[:, JOINTS]], -1)
-        src = self.state(zero_palm, check=False).keypoints[:, PALM_KEYPOINTS]
-        R, t = so3.kabsch(src, keypoints[:, PALM_KEYPOINTS])
-        pose[:, PALM_T] = t
-        pose[:, PALM_R] = so3.log(R)
-        return pose
+        """Pose ``(B, 27)`` whose palm is rigidly aligned (Kabsch) to the palm keypoints of ``(B, 21, 3)``; the
+        joint angles of ``pose`` (default: the rest pose) kept (:func:`torchhand.hand.ik.place_palm`)."""
+        return ik.place_palm(self, keypoints, pose)
 
     def keypoint_scale_and_side(self, keypoints: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """How keypoints ``(..., 21, 3)`` compare with this hand: their ``scale (...)`` and ``side (...)``.
-
-        ``scale``: the median over the 20 bones that no pose changes (wrist to each digit's base, then along
-        each digit) of the bone's length over the model's (1 for this hand, about 1000 for keypoints in
-        millimetres). ``side``: the signed distance of the thumb's CMC and MCP keypoints from the palm plane
-        (wrist, index and little MCP, oriented by the cross product of the two palm edges), over the model's
-        own at rest: about +2 (from +0.5 to +3) for a hand of the model's side, the negative for its mirror
-        image (NaN for degenerate sets).
-        """
-        check_tensor(keypoints, f"... {NUM_KEYPOINTS} 3", "keypoints")
-        check_same_device(keypoints, self.lower, names=("keypoints", "model"))
-        rest = self.state(self.rest_pose(), check=False).keypoints.to(keypoints.dtype)
-        a, b = _BONES
-        length = (keypoints[..., b, :] - keypoints[..., a, :]).norm(dim=-1)
-        scale = (length / (rest[b] - rest[a]).norm(dim=-1)).median(-1).values
-        return scale, _thumb_offset(keypoints) / _thumb_offset(rest)
-
-    def _check_keypoint_sets(self, keypoints: torch.Tensor) -> None:
-        """The scale and side checks of :meth:`fit_keypoints` on ``keypoints (B, 21, 3)``."""
-        scale, side = self.keypoint_scale_and_side(keypoints)
-        bad_scale = ~((scale >= KEYPOINT_SCALE_RANGE[0]) & (scale <= KEYPOINT_SCALE_RANGE[1]))  # NaN too
-        mirrored = ~bad_scale & (side < -0.5)
-        B = keypoints.shape[0]
-        other = "left" if self.side == "right" else "right"
-        n = int(bad_scale.sum())
-        if n:
-            typical = float(scale[bad_scale].nan_to_num(0.0).median())
-            hint = " (keypoints in millimetres? the model is in metres)" if 300 < typical < 3000 else ""
-            lo, hi = KEYPOINT_SCALE_RANGE
-            _report(
-                n,
-                B,
-                f"keypoints: {n} of {B} sets are not the size of the model's hand: their bones are {typical:.3g}x "
-                f"its bones (expected {lo:g}x to {hi:g}x){hint}",
-            )
-        n = int(mirrored.sum())
-        if n:
-            _report(
-                n,
-                B,
-                f"keypoints: {n} of {B} sets are the mirror image of the model's {self.side} hand (the thumb lies on "
-                f"the other side of the palm): keypoints of a {other} hand? (HandModel(side={other!r}))",
-            )
+        """How keypoints ``(..., 21, 3)`` compare with this hand: ``scale (...)`` (1 for this hand's bones,
+        about 1000 in millimetres) and ``side (...)`` (about +2 for this side, negative for the mirror image);
+        :func:`torchhand.hand.ik.keypoint_scale_and_side`."""
+        return ik.keypoint_scale_and_side(self, keypoints)
 
     def fit_keypoints(
         self,
@@ -737,82 +543,11 @@ class HandModel(nn.Module):
         rtol: float = 1e-4,
         step_tol: float = 1e-6,
     ) -> torch.Tensor | tuple[torch.Tensor, SolverInfo]:
-        """Batched inverse kinematics: the in-limit pose whose keypoints best match ``keypoints (..., 21, 3)``.
-
-        Damped Gauss-Newton (:func:`torchhand.solver.gauss_newton`) with joint limits. ``init (..., 27)``
-        defaults to the rest pose with the palm rigidly aligned to the palm keypoints. ``weights (..., 21)``
-        weigh the keypoints.
-
-        An element stops, ``converged``, once its residual's RMS per coordinate is below ``tolerance`` metres
-        (exact keypoints of this hand), or once an accepted step lowers the cost by less than ``rtol`` of it or
-        moves the pose by less than ``step_tol`` (noisy keypoints, or those of another hand, whose residual
-        cannot fall to ``tolerance``: 1,000 sets with 3 mm noise stop after 8 iterations on average, each within
-        0.2% of the residual that 100 iterations reach, where they ran 23 iterations on average and up to 100
-        with the old ``rtol=1e-7``). Elements that have
-        stopped leave the working batch (``compact_fraction`` of :func:`~torchhand.solver.gauss_newton`), so a few
-        slow ones cost little. The fit runs near the origin (shifted by the keypoints' centroid rounded to whole
-        metres, which is exact), so keypoints far from the origin fit as well as near it.
-
-        Checks (value checks: off with :func:`torchhand.errors.set_value_checks`), from
-        :meth:`keypoint_scale_and_side`: a set whose bones are not 0.5x to 2x the model's (keypoints in
-        millimetres are 1000x) or that is the mirror image of the model's hand (the other side's keypoints).
-        When more than half of the sets fail a check, that is a :class:`~torchhand.errors.ModelError` (the whole
-        input is of the wrong unit or side); when fewer do, a :class:`~torchhand.errors.TorchhandWarning` with
-        their count, and all are fitted.
-
-        Returns ``pose (..., 27)`` (and a :class:`SolverInfo` with ``return_info``).
-        """
-        check_tensor(keypoints, f"... {NUM_KEYPOINTS} 3", "keypoints")
-        lead = keypoints.shape[:-2]
-        target = keypoints.reshape(-1, NUM_KEYPOINTS, 3)
-        if target.dtype != self.dtype:
-            raise DTypeError(f"keypoints: expected {self.dtype} like the model, got {target.dtype}")
-        check_same_device(target, self.lower, names=("keypoints", "model"))
-        B = target.shape[0]
-        if B and value_checks_enabled():
-            self._check_keypoint_sets(target)
-        # near the origin: an exact shift (zero within half a metre of it), added back to the palm at the end
-        offset = target.mean(1).round()  # (B, 3)
-        target = target - offset[:, None]
-        if init is None:
-            x0 = self.place_palm(target)
-        else:
-            self._check_pose(init)
-            x0 = init.reshape(-1, NUM_PARAMS)
-            if x0.shape[0] != B:
-                raise ModelError(f"init: expected {B} poses to match the keypoints, got {x0.shape[0]}")
-            x0 = x0.clone()
-            x0[:, PALM_T] = x0[:, PALM_T] - offset
-        sw = None
-        if weights is not None:
-            check_tensor(weights, f"... {NUM_KEYPOINTS}", "weights")
-            sw = weights.reshape(B, NUM_KEYPOINTS, 1, 1).clamp(min=0).sqrt()
-        M = 3 * NUM_KEYPOINTS
-
-        def residual(x, rows):
-            st = self.state(x, "keypoints", check=False)
-            r = st.keypoints - target[rows]
-            J = st.J_keypoints
-            if sw is not None:
-                r, J = r * sw[rows, ..., 0], J * sw[rows]
-            return r.reshape(-1, M), J.reshape(-1, M, NUM_PARAMS)
-
-        cost_tol = 0.5 * M * tolerance**2
-        pose, info = gauss_newton(
-            residual,
-            x0,
-            retract_pose,
-            self.lower,
-            self.upper,
-            max_iters=max_iters,
-            cost_tol=cost_tol,
-            rtol=rtol,
-            step_tol=step_tol,
-            compact_fraction=IK_COMPACT_FRACTION,
-        )
-        pose[:, PALM_T] = pose[:, PALM_T] + offset
-        pose = pose.reshape(*lead, NUM_PARAMS)
-        return (pose, info) if return_info else pose
+        """Batched inverse kinematics: the in-limit pose ``(..., 27)`` whose keypoints best match ``keypoints
+        (..., 21, 3)`` (``init (..., 27)``, ``weights (..., 21)``; and a :class:`~torchhand.solver.SolverInfo`
+        with ``return_info``). Damped Gauss-Newton with joint limits, unit and side checks of the keypoints:
+        :func:`torchhand.hand.ik.fit_keypoints` documents the arguments, the stopping rules and the checks."""
+        return ik.fit_keypoints(self, keypoints, init, weights, max_iters, tolerance, return_info, rtol, step_tol)
 
     def random_pose(self, *batch_shape: int, generator: torch.Generator | None = None, margin: float = 0.0):
         """Joint angles uniform within the limits (shrunk by ``margin`` rad), palm at the origin unrotated."""

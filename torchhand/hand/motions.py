@@ -1,6 +1,6 @@
 """Pose sequences for simulation and evaluation: the paper's finger wave, smooth random motion, named poses.
 
-Every function returns poses ``(T, 27)`` (``T`` frames, the layout of :data:`torchhand.hand.model.PARAM_NAMES`) in
+Every function returns poses ``(T, 27)`` (``T`` frames, the layout of :data:`torchhand.layout.PARAM_NAMES`) in
 the model's dtype and on its device, with every joint angle inside the model's limits (``model.clamp``).
 Values are built on the CPU in float64 and moved once, so a sequence is the same on every device up to the
 rounding of the model's dtype.
