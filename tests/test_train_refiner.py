@@ -1,4 +1,6 @@
-"""The worked example (scripts/train_refiner.py, refiner_example): its pieces, and its --quick run end to end."""
+"""The worked example (scripts/train_refiner.py): its network, its settings, and its --quick run end to end.
+
+The library pieces it uses (torchhand.nn rotations, frames, heads, hypotheses) have their own tests."""
 
 from __future__ import annotations
 
@@ -10,57 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from benchmarks import train as T
+import train_refiner as T
 
-from torchhand import HandModel, so3
+from torchhand import HandModel
 from torchhand.errors import TorchhandError
 
 SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "train_refiner.py"
-
-
-def _rotations(n: int, seed: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    return so3.exp(torch.randn(n, 3, generator=g))
-
-
-def test_canonical_frame_is_a_rotation_and_follows_the_cloud():
-    model = HandModel()
-    g = torch.Generator().manual_seed(0)
-    pose = model.random_pose(3, generator=g)
-    local = model.keypoints(pose)  # any rigid cloud with a clear shape
-    pts = torch.cat([local, local[:, :5] * 0.5], 1)
-    mask = torch.ones(pts.shape[:2], dtype=torch.bool)
-    mu, A = T.canonical_frame(pts, mask)
-    eye = torch.eye(3).expand(3, 3, 3)
-    assert torch.allclose(A.transpose(-1, -2) @ A, eye, atol=1e-5)
-    assert torch.allclose(torch.linalg.det(A), torch.ones(3), atol=1e-5)
-    # a rigid motion of the cloud moves the frame with it: the canonical coordinates do not change
-    R, t = _rotations(3, 1), torch.tensor([0.1, -0.2, 0.3])
-    moved = pts @ R.transpose(-1, -2) + t
-    mu2, A2 = T.canonical_frame(moved, mask)
-    q, q2 = (pts - mu[:, None]) @ A, (moved - mu2[:, None]) @ A2
-    assert torch.allclose(q, q2, atol=1e-5)
-    # padding does not count
-    padded = torch.cat([pts, torch.full((3, 4, 3), 9.0)], 1)
-    mu3, A3 = T.canonical_frame(padded, torch.cat([mask, torch.zeros(3, 4, dtype=torch.bool)], 1))
-    assert torch.allclose(mu3, mu, atol=1e-6) and torch.allclose(A3, A, atol=1e-5)
-
-
-def test_world_pose_of_a_hypothesis_gives_its_keypoints():
-    model = HandModel()
-    net = T.PosePointNet(model, width=32, hypotheses=4)
-    q = torch.randn(5, 64, 3, generator=torch.Generator().manual_seed(2)) * 0.03
-    with torch.no_grad():
-        head = net(q)
-        kp_c = T.hypothesis_keypoints(model, head)  # canonical frame
-    assert head.R.shape == (5, 4, 3, 3) and head.joints.shape == (5, 4, 21)
-    assert bool(((head.joints >= model.lower[6:]) & (head.joints <= model.upper[6:])).all())
-    mu, A = torch.randn(5, 3) * 0.1, _rotations(5, 3)
-    pick = torch.tensor([0, 1, 2, 3, 1])
-    pose = T.world_pose(head, mu, A, pick)
-    world = model.keypoints(pose)
-    expect = mu[:, None] + kp_c[torch.arange(5), pick] @ A.transpose(-1, -2)
-    assert torch.allclose(world, expect, atol=1e-5)
 
 
 def test_the_start_of_the_network_is_the_prior_mean_with_the_fingers_along_the_longest_axis():
@@ -68,7 +25,7 @@ def test_the_start_of_the_network_is_the_prior_mean_with_the_fingers_along_the_l
     start = (model.lower[6:] + model.upper[6:]) / 2
     net = T.PosePointNet(model, width=32, hypotheses=4, start_joints=start)
     with torch.no_grad():
-        net.out.weight.zero_()
+        net.pose_head.linear.weight.zero_()
         head = net(torch.randn(2, 16, 3))
     assert torch.allclose(head.joints, start.expand(2, 4, -1), atol=1e-5)
     fingers = head.R[..., :, 1]  # the hand's y axis in the canonical frame

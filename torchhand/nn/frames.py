@@ -25,10 +25,11 @@ __all__ = ["canonical_frame", "to_canonical", "from_canonical", "axis_flips"]
 def canonical_frame(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The masked mean ``mu (..., 3)`` and principal axes ``A (..., 3, 3)`` of ``points (..., N, 3)``.
 
-    ``mask (..., N)`` (bool) marks the valid points; padding does not count. The covariance is decomposed in
-    float64 (``eigh``) and cast back to the points' dtype; a cloud without valid points gets ``mu = 0``. The
-    signs follow the module's convention (third moments positive along the first two axes, the third axis their
-    cross product), so ``det A = +1``. Differentiable where the principal variances are distinct.
+    ``mask (..., N)`` (bool) marks the valid points; padding does not count, whatever its values (NaN included).
+    The covariance is decomposed in float64 (``eigh``) and cast back to the points' dtype; a cloud without valid
+    points gets ``mu = 0``. The signs follow the module's convention (third moments positive along the first two
+    axes, the third axis their cross product), so ``det A = +1``. Differentiable where the principal variances are
+    distinct.
 
     Raises:
         ShapeError, DTypeError: unless ``points`` is a floating-point ``(..., N, 3)`` tensor and ``mask`` a bool
@@ -40,9 +41,10 @@ def canonical_frame(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Ten
         raise DTypeError(f"mask: expected a bool tensor, got {mask.dtype}")
     check_same_device(points, mask, names=("points", "mask"))
     w = mask.to(points.dtype)[..., None]
+    valid = mask[..., None]
     n = w.sum(-2).clamp(min=1)
-    mu = (points * w).sum(-2) / n
-    d = (points - mu[..., None, :]) * w
+    mu = torch.where(valid, points, 0.0).sum(-2) / n
+    d = torch.where(valid, points - mu[..., None, :], 0.0)
     cov = d.transpose(-1, -2) @ d / n[..., None]
     _, vecs = torch.linalg.eigh(cov.double())
     A = vecs.flip(-1).to(points.dtype)
