@@ -107,7 +107,9 @@ def bounded_joints(logits: torch.Tensor, lower: torch.Tensor, upper: torch.Tenso
     return joints.clamp(lower, upper)
 
 
-def bounded_logits(joints: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, margin: float = 0.02):
+def bounded_logits(
+    joints: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, margin: float = 0.02
+) -> torch.Tensor:
     """The logits ``(..., 21)`` of joint angles ``joints (..., 21)``: the inverse of :func:`bounded_joints`, with the
     joints' relative position in the range clamped to ``[margin, 1 - margin]`` (a start the sigmoid can leave)."""
     check_tensor(joints, f"... {NUM_JOINTS}", "joints", finite=False)
