@@ -224,3 +224,27 @@ def test_lazy_exports_resolve_on_first_use_and_refuse_unknown_names():
     assert hand.HandModel.__module__ == "torchhand.hand.model"
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         hand.nope  # noqa: B018
+
+
+def test_no_public_name_is_shadowed_by_a_module():
+    """``from torchhand.estimate import ecm`` is the function whatever was imported before: with every module of
+    the package imported, each package's public names are still what they name, not a submodule of that name
+    (a submodule import sets the package attribute of its name)."""
+    code = (
+        "import importlib, json, pkgutil, types, torchhand\n"
+        "mods = [m.name for m in pkgutil.walk_packages(torchhand.__path__, 'torchhand.')]\n"
+        "mods = [m for m in mods if m != 'torchhand.__main__']\n"
+        "for m in mods: importlib.import_module(m)\n"
+        "bad = []\n"
+        "for pkg in ['torchhand'] + [m for m in mods if hasattr(importlib.import_module(m), '__path__')]:\n"
+        "    p = importlib.import_module(pkg)\n"
+        "    for n in getattr(p, '__all__', []):\n"
+        "        v = getattr(p, n)\n"
+        "        target = getattr(p, '_LAZY', {}).get(n)\n"
+        "        if isinstance(v, types.ModuleType) and v.__name__ != target:\n"
+        "            bad.append(f'{pkg}.{n} is the module {v.__name__}')\n"
+        "print(json.dumps([len(mods), bad]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=True)
+    count, bad = json.loads(out.stdout.strip().splitlines()[-1])
+    assert count > 60 and not bad, bad
