@@ -34,6 +34,7 @@ CHECKS = {
     "labels": (r"keypoint label error ([0-9.e+-]+) m", 1e-5),  # m, stored keypoints against the stored hand
     # mm, an 8-camera hull of a closing fist (160 px): hull-aware with the low-lag stop, and with digit restarts
     "hull": (r"^hull-aware, low-lag: mean keypoint error ([0-9.]+) mm", 4.0),
+    "training": (r"(\d+) joints outside the limits", 1),  # docs/training.md: poses of a 4-hypothesis head
     "hull-restarts": (r"^with digit restarts: mean keypoint error ([0-9.]+) mm", 4.0),
 }
 
