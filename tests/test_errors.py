@@ -58,3 +58,16 @@ def test_value_check_switch_restores_the_previous_setting():
         assert set_value_checks(True) is False
     with pytest.raises(NonFiniteError):
         check_finite(nan, "x")
+
+
+def test_value_checks_step_aside_under_a_transform():
+    """Under vmap a check cannot read the data (bool of a batched tensor): it is skipped, not an error."""
+    nan = torch.tensor([[1.0], [float("nan")]])
+
+    def checked(x):
+        check_finite(x, "x")
+        return x
+
+    torch.testing.assert_close(torch.func.vmap(checked)(nan), nan, equal_nan=True)
+    with pytest.raises(NonFiniteError):  # eager mode checks, the setting untouched
+        checked(nan)

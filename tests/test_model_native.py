@@ -5,7 +5,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from torchhand.errors import DTypeError, ModelError, value_checks
+from torchhand.errors import DTypeError, ModelError
 from torchhand.hand.kinematics import chain_transforms
 from torchhand.hand.model import HandModel
 from torchhand.hand.shape import HandShape, shape_geometry
@@ -242,8 +242,7 @@ def test_vmap_over_hands():
     scales = (0.9, 1.0, 1.2)
     V = torch.stack([HandShape().scaled(s).to_vector() for s in scales])
     P = random_poses(m, 3, seed=14)
-    with value_checks(False):
-        k = torch.func.vmap(lambda v, p: functional_call(m, {"shape_vector": v}, (p,)).keypoints)(V, P)
+    k = torch.func.vmap(lambda v, p: functional_call(m, {"shape_vector": v}, (p,)).keypoints)(V, P)
     for i, s in enumerate(scales):
         one = HandModel.from_shape(HandShape().scaled(s), dtype=torch.float64, learnable_shape=True)
         torch.testing.assert_close(k[i], one.keypoints(P[i]), rtol=0, atol=1e-15)
@@ -273,17 +272,17 @@ def test_learnable_state_dict_round_trips():
 
 def test_vmap_and_jacrev_over_keypoints(model64):
     p = random_poses(model64, 3, seed=7)
-    with value_checks(False):  # the finiteness check reads data, which vmap cannot
-        torch.testing.assert_close(torch.func.vmap(model64.keypoints)(p), model64.keypoints(p), rtol=0, atol=1e-15)
-        means, covs = torch.func.vmap(model64.gaussians)(p)
-        torch.testing.assert_close(covs, model64.gaussians(p)[1], rtol=0, atol=1e-15)
-        J = torch.func.vmap(torch.func.jacrev(model64.keypoints))(p)  # (4, 21, 3, 27)
+    # the default settings: the value checks step aside under vmap (tests/test_transforms.py)
+    torch.testing.assert_close(torch.func.vmap(model64.keypoints)(p), model64.keypoints(p), rtol=0, atol=1e-15)
+    means, covs = torch.func.vmap(model64.gaussians)(p)
+    torch.testing.assert_close(covs, model64.gaussians(p)[1], rtol=0, atol=1e-15)
+    J = torch.func.vmap(torch.func.jacrev(model64.keypoints))(p)  # (4, 21, 3, 27)
     J_ref = torch.autograd.functional.jacobian(model64.keypoints, p[1])
     torch.testing.assert_close(J[1], J_ref, rtol=0, atol=1e-13)
     _, J_analytic = model64.keypoint_jacobian(p)  # the same columns, but the palm rotation's (a local increment)
     cols = [*range(3), *range(6, 27)]
     torch.testing.assert_close(J[..., cols], J_analytic[..., cols], rtol=0, atol=1e-12)
-    J1 = torch.func.jacrev(model64.keypoints)(p[0])  # with the value checks on: outside vmap they run
+    J1 = torch.func.jacrev(model64.keypoints)(p[0])  # jacrev alone: the same numbers
     torch.testing.assert_close(J1, J[0], rtol=0, atol=0)
 
 
@@ -340,18 +339,17 @@ def test_autocast_cuda_float16():
 
 @pytest.mark.slow
 def test_compile_fullgraph(model32):
-    """With value checks off, keypoints and Gaussians compile into one graph each (small batch: about 50 s of
-    compilation on a 2-core CPU) and give the eager values."""
+    """With the default settings (the value checks step aside while traced), keypoints and Gaussians compile
+    into one graph each (small batch: about 50 s of compilation on a 2-core CPU) and give the eager values."""
     p = random_poses(model32, 4, seed=12)
     torch._dynamo.reset()
-    with value_checks(False):
-        keypoints = torch.compile(model32.keypoints, fullgraph=True)
-        gaussians = torch.compile(model32.gaussians, fullgraph=True)
-        torch.testing.assert_close(keypoints(p), model32.keypoints(p), rtol=0, atol=1e-6)
-        for a, b in zip(gaussians(p), model32.gaussians(p)):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8)
-        learn = HandModel(learnable_shape=True)
-        assert torch._dynamo.explain(learn.keypoints)(p).graph_break_count == 0
+    keypoints = torch.compile(model32.keypoints, fullgraph=True)
+    gaussians = torch.compile(model32.gaussians, fullgraph=True)
+    torch.testing.assert_close(keypoints(p), model32.keypoints(p), rtol=0, atol=1e-6)
+    for a, b in zip(gaussians(p), model32.gaussians(p)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8)
+    learn = HandModel(learnable_shape=True)
+    assert torch._dynamo.explain(learn.keypoints)(p).graph_break_count == 0
 
 
 @pytest.mark.slow
@@ -365,6 +363,5 @@ def test_export(model32):
             return self.model.keypoints(pose)
 
     p = random_poses(model32, 3, seed=13)
-    with value_checks(False):
-        exported = torch.export.export(Keypoints(model32), (p,))
+    exported = torch.export.export(Keypoints(model32), (p,))
     torch.testing.assert_close(exported.module()(p), model32.keypoints(p), rtol=0, atol=0)

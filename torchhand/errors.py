@@ -4,9 +4,17 @@ Every check raises a subclass of :class:`TorchhandError` (itself a ``ValueError`
 expected and what came, so a caller can catch one type and a user reads one clear line.
 
 Shape, dtype and device checks read only metadata and always run. Value checks (:func:`check_finite`: NaN and
-inf) read the data, which on a GPU waits for it (a host sync): they run by default and can be switched off for
-production loops with :func:`set_value_checks` or the :func:`value_checks` context manager. Hot loops inside
-the package call the public kernels with ``check=False`` instead, so they never sync on a check.
+inf; the keypoint checks of ``HandModel.fit_keypoints``) read the data, which on a GPU waits for it (a host
+sync): they run by default and can be switched off for production loops with :func:`set_value_checks` or the
+:func:`value_checks` context manager. Hot loops inside the package call the public kernels with ``check=False``
+instead, so they never sync on a check.
+
+Value checks step aside by themselves while a function is traced or transformed, where the data they read is
+not there to read: under ``torch.compile`` and ``torch.export`` (a check would be a data-dependent branch, a
+graph break or an error with ``fullgraph=True``), ``torch.jit.trace``, and any ``torch.func`` transform
+(``vmap``, ``grad``, ``jacrev``, ``jacfwd``, ``functionalize``: ``bool()`` of a batched tensor is an error).
+So ``torch.func.vmap(model.keypoints)`` and ``torch.compile(model.keypoints, fullgraph=True)`` work with the
+default settings; check the inputs before the transform where they may hold NaN.
 """
 
 from __future__ import annotations
@@ -46,13 +54,40 @@ __all__ = [
 _VALUE_CHECKS = [True]
 
 
+def _traced_or_transformed() -> bool:
+    """Whether this code runs under ``torch.compile``/``torch.export`` tracing, ``torch.jit.trace`` or an active
+    ``torch.func`` transform.
+
+    ``torch.compiler.is_compiling()`` is the public flag of dynamo and export (strict and non-strict); dynamo
+    folds it to a constant, so a check behind it leaves no trace in the graph. For the functorch transforms
+    torch has no public query; ``torch._C._are_functorch_transforms_active()`` (true while any functorch
+    interpreter, vmap/grad/jvp/functionalize, is on the stack: what ``torch.autograd.backward`` and
+    ``autograd.Function`` test to refuse or redirect themselves inside a transform) is the one torch itself uses
+    and dynamo traces as a constant; ``torch._C._functorch.peek_interpreter_stack()`` says the same where it is
+    missing (checked on torch 2.13). Evaluated in this order so that under ``torch.compile`` nothing after the
+    first test is traced.
+    """
+    if torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return True
+    active = getattr(torch._C, "_are_functorch_transforms_active", None)
+    if active is not None:
+        return bool(active())
+    return torch._C._functorch.peek_interpreter_stack() is not None
+
+
 def value_checks_enabled() -> bool:
-    """Whether the value checks that read tensor data (and so sync with a GPU) are on."""
-    return _VALUE_CHECKS[0]
+    """Whether the value checks that read tensor data (and so sync with a GPU) run here and now: the setting of
+    :func:`set_value_checks` (on by default), and never while the code is traced (``torch.compile``,
+    ``torch.export``, ``torch.jit.trace``) or under a ``torch.func`` transform (``vmap``, ``grad``, ``jacrev``,
+    ``jacfwd``), where the data is not there to read."""
+    return _VALUE_CHECKS[0] and not _traced_or_transformed()
 
 
 def set_value_checks(enabled: bool) -> bool:
-    """Switch the value checks on or off for the whole process; returns the previous setting."""
+    """Switch the value checks on or off for the whole process; returns the previous setting.
+
+    On (the default) they still step aside while traced or transformed (:func:`value_checks_enabled`); off they
+    never run (production loops on a GPU: no host sync per call)."""
     previous = _VALUE_CHECKS[0]
     _VALUE_CHECKS[0] = bool(enabled)
     return previous
@@ -60,7 +95,8 @@ def set_value_checks(enabled: bool) -> bool:
 
 @contextlib.contextmanager
 def value_checks(enabled: bool) -> Iterator[None]:
-    """Context manager: value checks on or off inside the block, the previous setting restored after it."""
+    """Context manager: value checks on or off inside the block, the previous setting restored after it (the
+    checks step aside under tracing and ``torch.func`` transforms either way: :func:`value_checks_enabled`)."""
     previous = set_value_checks(enabled)
     try:
         yield
@@ -234,8 +270,9 @@ def check_float(x: torch.Tensor, name: str = "tensor") -> None:
 
 
 def check_finite(x: torch.Tensor, name: str = "tensor") -> None:
-    """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf (a value check: see :func:`set_value_checks`)."""
-    if not _VALUE_CHECKS[0]:
+    """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf (a value check: off with :func:`set_value_checks`,
+    skipped while traced or transformed, :func:`value_checks_enabled`)."""
+    if not value_checks_enabled():
         return
     if not bool(torch.isfinite(x).all()):
         n_nan = int(torch.isnan(x).sum())

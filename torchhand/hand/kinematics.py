@@ -148,5 +148,5 @@ def point_jacobian(
     o = torch.cat([origins, pad], 1)[:, joint_idx]
     cross = torch.linalg.cross(a, points[:, :, None, :] - o, dim=-1)  # (B, M, W, 3)
     index = (joint_idx + NUM_PALM).expand(B, M, W)[:, :, None, :].expand(B, M, 3, W)
-    J.scatter_(-1, index, cross.transpose(-1, -2))
+    J = J.scatter(-1, index, cross.transpose(-1, -2))  # out of place: torch.func.vmap has a rule for it
     return J[..., :NUM_PARAMS]

@@ -89,14 +89,20 @@ class HandModel(nn.Module):
     The principal axes (``segment_variances``, ``segment_axes_local``, used by the estimator's M-step) are
     computed from it without gradient. :meth:`hand_shape` gives the current :class:`HandShape`. One hand per pose:
     ``torch.func.vmap(lambda v, p: torch.func.functional_call(model, {"shape_vector": v}, (p,)).keypoints)(V, P)``
-    with shape vectors ``V (B, 52)`` and poses ``P (B, 27)`` (value checks off).
+    with shape vectors ``V (B, 52)`` and poses ``P (B, 27)``.
 
     **torch-native.** Forward kinematics is plain tensor code (:func:`~torchhand.hand.kinematics.chain_transforms`
     on the chain pytorch-kinematics parsed; ``backend="pk"`` runs pytorch-kinematics' own kernel, bit-identical).
-    With value checks off (:func:`torchhand.errors.set_value_checks`) ``torch.compile(model.keypoints,
-    fullgraph=True)`` (and :meth:`gaussians`, :meth:`state`) compile without graph breaks; ``torch.func.vmap``,
-    ``jacrev`` and second derivatives go through; under ``torch.autocast`` the geometry runs in the model's
-    dtype (float16/bfloat16 poses are cast up; 16-bit kinematics would be millimetres off).
+    ``torch.compile(model.keypoints, fullgraph=True)`` (and :meth:`gaussians`, :meth:`state`) compile without
+    graph breaks; ``torch.func.vmap``, ``jacrev``, ``jacfwd`` and second derivatives go through (:meth:`state`'s
+    :class:`~torchhand.hand.state.HandState` is a pytree). The value checks (NaN poses: on by default,
+    :func:`torchhand.set_value_checks` / :func:`torchhand.value_checks`) step aside by themselves under these
+    transforms (:func:`torchhand.errors.value_checks_enabled`): check the inputs before one where they may hold
+    NaN. Not transformable: :meth:`fit_keypoints` (an iterative solver whose elements stop one by one), and
+    ``backend="pk"`` under ``vmap`` (pytorch-kinematics updates tensors in place) or ``jacrev`` (its analytic
+    backward is an ``autograd.Function`` without ``setup_context``; ``analytical_grad=False`` goes through).
+    Under ``torch.autocast`` the geometry runs in the model's dtype (float16/bfloat16 poses are cast up; 16-bit
+    kinematics would be millimetres off).
     """
 
     param_names: tuple[str, ...] = PARAM_NAMES
@@ -419,7 +425,8 @@ class HandModel(nn.Module):
             jacobians: ``"none"``; ``"keypoints"`` (``J_keypoints``); ``"segments"`` (``J_means`` and
                 ``J_rotations``, no covariances: what the estimator needs); ``"all"``.
             check: check the pose (shape, dtype, device and finiteness; the finiteness check syncs with a GPU
-                and is a value check, off with :func:`torchhand.errors.set_value_checks`).
+                and is a value check: off with :func:`torchhand.errors.set_value_checks`, skipped under
+                ``torch.compile`` and ``torch.func`` transforms).
                 The estimator's loops pass ``False``: their poses come from checked inputs.
             analytical_grad: ``backend="pk"`` only: pytorch-kinematics' analytic backward (``False``: autograd
                 through its forward, which supports double backward). The native backend (the default) is

@@ -64,6 +64,11 @@ class HandState:
         return HandState(**out)
 
 
+# a pytree node (its fields the children, ``None`` ones empty), so that ``torch.func.vmap``/``jacrev`` and
+# ``torch.compile`` take a function returning a HandState (``vmap(model.state)``) like one returning tensors
+torch.export.register_dataclass(HandState, serialized_type_name="torchhand.hand.state.HandState")
+
+
 @dataclass
 class HandGeometry:
     """The shape-derived tensors the kinematics use (differentiable in ``shape_vector`` for a learnable shape).

@@ -196,8 +196,10 @@ def mixture_nll(
         saves. Under ``torch.autocast`` it runs in the model's dtype (lower-precision inputs are cast up).
 
     Raises:
-        ShapeError, DTypeError, DeviceError, NonFiniteError (value checks, :func:`torchhand.errors.value_checks`),
-        TorchhandError: bad options.
+        ShapeError, DTypeError, DeviceError, NonFiniteError (value checks: off with
+        :func:`torchhand.errors.value_checks`, skipped under ``torch.compile`` and ``torch.func`` transforms, so
+        ``vmap``, ``jacrev`` and ``torch.compile(fullgraph=True)`` of the loss work as it is), TorchhandError: bad
+        options.
     """
     return -mixture_loglik(
         model, pose, points, mask, log_weights, outliers, outlier_weight, outlier_density, voxel_size,
