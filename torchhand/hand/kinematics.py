@@ -1,5 +1,6 @@
-"""Batched kinematics of the hand on tensors: the chain's forward kinematics, the palm transform and point
-Jacobians of the articulated chain.
+"""Batched kinematics of the hand on tensors: the chain's forward kinematics, the palm transform, point
+Jacobians of the articulated chain, and :func:`posed_state` (segment frames, Gaussians, keypoints and their
+Jacobians from the chain's frames: the body of ``HandModel.state``).
 
 The palm pose (translation ``c`` and axis-angle ``omega``, world frame) is applied outside the URDF chain,
 because pytorch-kinematics has no floating base. Jacobians take the palm rotation as a local increment:
@@ -18,9 +19,17 @@ import numpy as np
 import torch
 
 from torchhand import so3
-from torchhand.layout import NUM_PALM, NUM_PARAMS, PALM_R, PALM_T
+from torchhand.hand.state import HandState
+from torchhand.layout import JOINTS, NUM_KEYPOINTS, NUM_PALM, NUM_PARAMS, NUM_SEGMENTS, PALM_R, PALM_T
 
-__all__ = ["axis_angle_transforms", "chain_transforms", "palm_transform", "moving_joint_table", "point_jacobian"]
+__all__ = [
+    "axis_angle_transforms",
+    "chain_transforms",
+    "palm_transform",
+    "moving_joint_table",
+    "point_jacobian",
+    "posed_state",
+]
 
 
 def _homogeneous(R: torch.Tensor, t: torch.Tensor | None = None) -> torch.Tensor:
@@ -150,3 +159,56 @@ def point_jacobian(
     index = (joint_idx + NUM_PALM).expand(B, M, W)[:, :, None, :].expand(B, M, 3, W)
     J = J.scatter(-1, index, cross.transpose(-1, -2))  # out of place: torch.func.vmap has a rule for it
     return J[..., :NUM_PARAMS]
+
+
+def posed_state(
+    pose: torch.Tensor,
+    T_root_frames: torch.Tensor,
+    means_local: torch.Tensor,
+    covariances_local: torch.Tensor,
+    joint_axes: torch.Tensor,
+    point_joints: torch.Tensor,
+    segment_moved_by: torch.Tensor,
+    jacobians: str = "none",
+) -> HandState:
+    """The :class:`~torchhand.hand.state.HandState` of poses ``(B, 27)`` from their chain's forward kinematics.
+
+    Args:
+        pose: ``(B, 27)``; its palm transform (:func:`palm_transform`) places the chain in the world.
+        T_root_frames: ``(B, 16 + 21 + 21, 4, 4)`` the chain's frames in its root: the 16 segments, the 21
+            keypoint frames, then each joint's child frame (in :data:`~torchhand.layout.JOINT_NAMES` order).
+        means_local: ``(16, 3)``, covariances_local: ``(16, 3, 3)`` the segment moments in the segment frames.
+        joint_axes: ``(21, 3)`` the joint axes in their child frames. point_joints: ``(16 + 21, W)`` the joints
+            that move each segment mean and keypoint (:func:`moving_joint_table`). segment_moved_by: ``(16, 21)``
+            1 where a joint moves a segment.
+        jacobians: ``"none"``, ``"keypoints"``, ``"segments"`` (no covariances) or ``"all"``
+            (:data:`~torchhand.hand.state.Jacobians`).
+    """
+    K, J = NUM_SEGMENTS, NUM_KEYPOINTS
+    T_palm = palm_transform(pose)[:, None]
+    T_all = T_palm @ T_root_frames
+    T_seg, T_kp, T_j = T_all[:, :K], T_all[:, K : K + J], T_all[:, K + J :]
+    R = T_seg[..., :3, :3]
+    means = (R @ means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
+    covs = None if jacobians == "segments" else R @ covariances_local @ R.transpose(-1, -2)
+    keypoints = T_kp[..., :3, 3]
+    st = HandState(T_seg, means, covs, keypoints)
+    if jacobians == "none":
+        return st
+    axes = (T_j[..., :3, :3] @ joint_axes[..., None]).squeeze(-1)
+    origins = T_j[..., :3, 3]
+    R_palm, c = T_palm[:, 0, :3, :3], pose[:, PALM_T]
+    if jacobians == "keypoints":
+        st.J_keypoints = point_jacobian(keypoints, point_joints[K:], axes, origins, R_palm, c)
+        return st
+    if jacobians == "segments":
+        st.J_means = point_jacobian(means, point_joints[:K], axes, origins, R_palm, c)
+    else:
+        points = torch.cat([means, keypoints], 1)
+        Jp = point_jacobian(points, point_joints, axes, origins, R_palm, c)
+        st.J_means, st.J_keypoints = Jp[:, :K], Jp[:, K:]
+    Jr = pose.new_zeros(pose.shape[0], K, 3, NUM_PARAMS)
+    Jr[..., PALM_R] = R_palm[:, None]
+    Jr[..., JOINTS] = (axes[:, None] * segment_moved_by[None, :, :, None]).transpose(-1, -2)
+    st.J_rotations = Jr
+    return st

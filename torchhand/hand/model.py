@@ -21,7 +21,7 @@ from torch import nn
 
 from torchhand.errors import DTypeError, ModelError, TorchhandError, check_same_device, check_tensor
 from torchhand.hand import ik
-from torchhand.hand.kinematics import moving_joint_table, palm_transform, point_jacobian
+from torchhand.hand.kinematics import moving_joint_table, posed_state
 from torchhand.hand.shape import HandShape
 from torchhand.hand.state import HandGeometry, HandState, Jacobians, cylinder_geometry, principal_axes
 from torchhand.hand.urdf import BACKENDS, HandDescription, parse_urdf
@@ -31,11 +31,7 @@ from torchhand.layout import (
     KEYPOINT_FRAMES,
     KEYPOINT_NAMES,
     NUM_JOINTS,
-    NUM_KEYPOINTS,
     NUM_PARAMS,
-    NUM_SEGMENTS,
-    PALM_R,
-    PALM_T,
     PARAM_NAMES,
     SEGMENT_NAMES,
 )
@@ -452,7 +448,6 @@ class HandModel(nn.Module):
         return st if len(lead) == 1 else st.reshape(*lead)
 
     def _flat_state(self, pose: torch.Tensor, jacobians: str, analytical_grad: bool) -> HandState:
-        K, J = NUM_SEGMENTS, NUM_KEYPOINTS
         if self.learnable_shape:
             g = self.geometry()
             offsets, means_local, covs_local = g.chain_offsets, g.segment_means_local, g.segment_covariances_local
@@ -463,33 +458,9 @@ class HandModel(nn.Module):
             T_chain = self.chain.forward(pose[:, JOINTS], backend="native", offsets=offsets)  # (B, F, 4, 4)
         else:
             T_chain = self.chain.forward(pose[:, JOINTS], analytical_grad=analytical_grad, backend="pk")
-        T_palm = palm_transform(pose)[:, None]
-        T_all = T_palm @ T_chain[:, self._frames]
-        T_seg, T_kp, T_j = T_all[:, :K], T_all[:, K : K + J], T_all[:, K + J :]
-        R = T_seg[..., :3, :3]
-        means = (R @ means_local[..., None]).squeeze(-1) + T_seg[..., :3, 3]
-        covs = None if jacobians == "segments" else R @ covs_local @ R.transpose(-1, -2)
-        keypoints = T_kp[..., :3, 3]
-        st = HandState(T_seg, means, covs, keypoints)
-        if jacobians == "none":
-            return st
-        axes = (T_j[..., :3, :3] @ self.axes[..., None]).squeeze(-1)
-        origins = T_j[..., :3, 3]
-        R_palm, c = T_palm[:, 0, :3, :3], pose[:, PALM_T]
-        if jacobians == "keypoints":
-            st.J_keypoints = point_jacobian(keypoints, self.point_joints[K:], axes, origins, R_palm, c)
-            return st
-        if jacobians == "segments":
-            st.J_means = point_jacobian(means, self.point_joints[:K], axes, origins, R_palm, c)
-        else:
-            points = torch.cat([means, keypoints], 1)
-            Jp = point_jacobian(points, self.point_joints, axes, origins, R_palm, c)
-            st.J_means, st.J_keypoints = Jp[:, :K], Jp[:, K:]
-        Jr = pose.new_zeros(pose.shape[0], K, 3, NUM_PARAMS)
-        Jr[..., PALM_R] = R_palm[:, None]
-        Jr[..., JOINTS] = (axes[:, None] * self.segment_moved_by[None, :, :, None]).transpose(-1, -2)
-        st.J_rotations = Jr
-        return st
+        frames = T_chain[:, self._frames]
+        return posed_state(pose, frames, means_local, covs_local, self.axes, self.point_joints, self.segment_moved_by,
+                           jacobians)  # fmt: skip
 
     def segment_frames(self, pose: torch.Tensor) -> torch.Tensor:
         """World transforms ``T_world_segment (..., 16, 4, 4)`` of poses ``(..., 27)``."""
