@@ -6,6 +6,7 @@ import torch
 
 from torchhand.errors import DeviceError, DTypeError, ShapeError
 from torchhand.estimate.em import ECMConfig, ecm, estimate_voxel_size, expected_voxels
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
@@ -101,8 +102,7 @@ def test_track_without_any_voxel_slot(model):
         model,
         torch.zeros(2, 3, 0, 3, dtype=torch.float64),
         torch.zeros(2, 3, 0, dtype=torch.bool),
-        None,
-        model.keypoints(init),
+        init_keypoints=model.keypoints(init),
     )
     assert torch.allclose(res.pose, kp[:, None].expand(2, 3, -1))
 
@@ -195,7 +195,7 @@ def test_track_far_from_the_origin(model32, method):
     far = pts + shift
     far_init = gt[:1].clone()
     far_init[:, PALM_T] += shift
-    config = ECMConfig(method=method)
+    config = TrackConfig(ecm=ECMConfig(method=method))
     res_far = track(model32, far[None], mask[None], far_init, config=config)
     res_near = track(model32, (far - shift)[None], mask[None], gt[:1], config=config)
     res_orig = track(model32, pts[None], mask[None], gt[:1], config=config)

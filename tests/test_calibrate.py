@@ -12,12 +12,10 @@ from torchhand.estimate.calibrate import (
     CalibrationConfig,
     CalibrationError,
     calibrate_shape,
-    cylinder_sdf,
-    occupancy_cells,
-    occupancy_cross_entropy,
     select_frames,
     shape_prior,
 )
+from torchhand.estimate.occupancy import cylinder_sdf, occupancy_cells, occupancy_cross_entropy
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import random_motion
 from torchhand.hand.shape import HandShape

@@ -84,7 +84,9 @@ def test_track_hull_aware_and_low_lag(tmp_path, capsys):
     res = tmp_path / "res.h5"
     assert main(["track", str(seq), "--out", str(res), "--hull-aware", "--low-lag", "--digit-restarts"]) == 0
     r = read_result(res)
-    assert r["attrs"]["hull_aware"] == 1 and r["attrs"]["low_lag"] == 1 and r["attrs"]["digit_restarts"] == 1
+    assert r["attrs"]["hull_aware"] == 1 and r["attrs"]["digit_restarts"] == 1
+    stored = json.loads(r["attrs"]["track"])  # every setting, as TrackConfig.to_dict
+    assert stored["ecm"]["stop"] == "step" and stored["hull_aware"] and stored["recover"]
     err = mean_keypoint_error(r["keypoints"], read_sequence(seq).keypoints) * 1e3
     assert bool(torch.isfinite(err).all()) and float(err.mean()) < 10.0
     capsys.readouterr()

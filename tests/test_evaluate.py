@@ -17,6 +17,7 @@ from torchhand.cli import main
 from torchhand.data.pipeline import simulate_sequence
 from torchhand.data.result import read_result
 from torchhand.data.sequence import read_sequence, write_sequence
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.eval import evaluation as evaluate_module
 from torchhand.eval.evaluation import EvalConfig, evaluate, input_identity, result_settings
 from torchhand.eval.metrics import mean_keypoint_error
@@ -77,7 +78,8 @@ def test_report_fields_and_accuracy(single, data):
     out, r = single
     assert r["format"] == "torchhand.eval" and r["version"] == 1 and r["processes"] == 1
     assert {"torch", "python", "cores", "commit"} <= r["machine"].keys()
-    assert r["settings"]["method"] == "exact" and r["settings"]["init"] == "pose" and r["settings"]["outliers"]
+    track = r["settings"]["track"]
+    assert track["ecm"]["method"] == "exact" and r["settings"]["init"] == "pose" and track["ecm"]["outliers"]
     names = [s["name"] for s in r["sequences"]]
     assert names == ["000_a_wave", "001_b_random"]
     assert [s["frames"] for s in r["sequences"]] == [6, 5]
@@ -149,15 +151,16 @@ def test_hull_aware_eval_batches_rigs_of_different_sizes(model32, tmp_path, one_
         assert main(argv) == 0
         reports.append((out, json.loads((out / "report.json").read_text())))
     (out2, r2), (out1, r1) = reports
-    assert r2["settings"]["hull_aware"] is True and r2["settings"]["low_lag"] is True
-    assert r2["settings"]["digit_restarts"] is True
+    track2 = r2["settings"]["track"]
+    assert track2["hull_aware"] is True and track2["digit_restarts"] is True and track2["recover"] is True
+    assert track2["ecm"]["stop"] == "step" and track2["ecm"]["max_iters"] == 100  # the low-lag stop
     for a, b in zip(r2["sequences"], r1["sequences"], strict=True):
         ra, rb = read_result(out2 / a["result"]), read_result(out1 / b["result"])
         torch.testing.assert_close(ra["keypoints"], rb["keypoints"], rtol=1.2e-7, atol=1e-7)
     plain = tmp_path / "plain"
     assert main(["eval", str(d), "--out", str(plain), "--no-plots"]) == 0
     r0 = json.loads((plain / "report.json").read_text())
-    assert r0["settings"]["hull_aware"] is False
+    assert r0["settings"]["track"] == TrackConfig(recover=True).to_dict()
     capsys.readouterr()
 
 
@@ -220,8 +223,8 @@ def test_cli_options_are_recorded(data, tmp_path, one_thread, capsys):
     assert main(argv) == 0
     assert capsys.readouterr().out.startswith(f"wrote {tmp_path}/report.json: 1 sequences, 5 frames")
     r = json.loads((tmp_path / "report.json").read_text())
-    s = r["settings"]
-    assert (s["method"], s["init"], s["outliers"], s["velocity"], s["dtype"]) == (
+    s, t = r["settings"], r["settings"]["track"]
+    assert (t["ecm"]["method"], s["init"], t["ecm"]["outliers"], t["velocity"], s["dtype"]) == (
         "paper",
         "keypoints",
         False,
@@ -319,7 +322,7 @@ def test_item7_results_are_stored_per_sequence_and_resume_skips_them(single, dat
     assert all(s["timing"]["resumed"] for s in rep["sequences"])
     assert comparable(rep) == comparable(ref)  # exactly: the report scores what the result files hold
     # other settings: tracked again
-    rep = evaluate(dataclasses.replace(cfg, method="paper", plots=False))
+    rep = evaluate(dataclasses.replace(cfg, track=cfg.track.with_flags(method="paper"), plots=False))
     assert rep["timing"]["resumed_sequences"] == 0
     rep = evaluate(dataclasses.replace(cfg, plots=False))  # the paper results are stored now: exact ones again
     assert rep["timing"]["resumed_sequences"] == 0

@@ -1,6 +1,7 @@
 """The hull-aware fit: the model's own phantom volume (torchhand.estimate.hull) and its use in ECM and tracking."""
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -8,6 +9,7 @@ import torch
 from torchhand.errors import ShapeError
 from torchhand.estimate.em import ECMConfig, ecm
 from torchhand.estimate.hull import HullConfig, fit_hull, hull_phantoms
+from torchhand.estimate.track_config import TrackConfig, TrackConfigError
 from torchhand.estimate.tracker import digit_hypotheses, track
 from torchhand.eval.metrics import mean_keypoint_error
 from torchhand.hand import motions
@@ -15,6 +17,9 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import DIGITS, PALM_T
 from torchhand.observe.cameras import default_rig
 from torchhand.observe.simulate import SimulationConfig, render_sequence, simulate_voxels, visual_hull
+
+HULL = TrackConfig(hull_aware=True)
+RESTARTS = TrackConfig(digit_restarts=True)
 
 
 @pytest.fixture(scope="module")
@@ -112,11 +117,11 @@ def test_track_hull_aware_follows_the_fist(fist_hull):
     centers = cams.centers().to(points.dtype)
     kp = model.keypoints(poses)
     plain = track(model, points[None], mask[None], init_pose=poses[:1])
-    aware = track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=centers)
+    aware = track(model, points[None], mask[None], init_pose=poses[:1], config=HULL, camera_centers=centers)
     e_plain = mean_keypoint_error(plain.keypoints[0], kp).mean()
     e_aware = mean_keypoint_error(aware.keypoints[0], kp).mean()
     assert e_aware < e_plain, (e_aware, e_plain)
-    again = track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=centers[None])
+    again = track(model, points[None], mask[None], init_pose=poses[:1], config=HULL, camera_centers=centers[None])
     assert torch.equal(again.pose, aware.pose)
 
 
@@ -129,8 +134,9 @@ def test_track_hull_aware_does_not_depend_on_where_the_data_lie(fist_hull):
     start = poses[:1].double()
     moved = start.clone()
     moved[:, PALM_T] += shift
-    a = track(model64, pts[None, :2], mask[None, :2], init_pose=start, camera_centers=centers)
-    b = track(model64, (pts + shift)[None, :2], mask[None, :2], init_pose=moved, camera_centers=centers + shift)
+    a = track(model64, pts[None, :2], mask[None, :2], init_pose=start, config=HULL, camera_centers=centers)
+    moved_pts = (pts + shift)[None, :2]
+    b = track(model64, moved_pts, mask[None, :2], init_pose=moved, config=HULL, camera_centers=centers + shift)
     assert torch.allclose(b.keypoints, a.keypoints + shift, atol=1e-6)
 
 
@@ -150,7 +156,11 @@ def test_bad_input(fist_hull):
     with pytest.raises(ValueError, match="solid_margin"):
         HullConfig(solid_margin=-1.0)
     with pytest.raises(ShapeError, match="camera_centers"):
-        track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=torch.zeros(2, 5, 3))
+        track(model, points[None], mask[None], init_pose=poses[:1], config=HULL, camera_centers=torch.zeros(2, 5, 3))
+    with pytest.raises(TrackConfigError, match="needs camera_centers"):
+        track(model, points[None], mask[None], init_pose=poses[:1], config=HULL)
+    with pytest.raises(TrackConfigError, match="only used hull-aware"):
+        track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=centers)
 
 
 def test_low_lag_config():
@@ -165,7 +175,8 @@ def test_stop_on_step_converges_closer_on_solids(fist_hull):
     model, poses, _, _, _, solid_points, solid_mask = fist_hull
     kp = model.keypoints(poses)
     base = track(model, solid_points[None], solid_mask[None], init_pose=poses[:1])
-    low = track(model, solid_points[None], solid_mask[None], init_pose=poses[:1], config=ECMConfig.low_lag())
+    low_lag = TrackConfig(ecm=ECMConfig.low_lag())
+    low = track(model, solid_points[None], solid_mask[None], init_pose=poses[:1], config=low_lag)
     e_base = mean_keypoint_error(base.keypoints[0], kp).mean()
     e_low = mean_keypoint_error(low.keypoints[0], kp).mean()
     assert e_low < e_base, (e_low, e_base)
@@ -177,9 +188,10 @@ def test_hull_aware_recovery_makes_no_false_reinitialisation(fist_hull):
     lost, and recovery on changes nothing."""
     model, poses, cams, points, mask, *_ = fist_hull
     centers = cams.centers().to(points.dtype)
-    kw = {"init_pose": poses[:1], "camera_centers": centers, "config": ECMConfig.low_lag()}
-    on = track(model, points[None], mask[None], recover=True, **kw)
-    off = track(model, points[None], mask[None], **kw)
+    config = TrackConfig(ecm=ECMConfig.low_lag(), hull_aware=True)
+    kw = {"init_pose": poses[:1], "camera_centers": centers}
+    on = track(model, points[None], mask[None], config=dataclasses.replace(config, recover=True), **kw)
+    off = track(model, points[None], mask[None], config=config, **kw)
     assert not bool(on.reinitialized.any()) and bool((on.health >= 0).all())
     assert torch.equal(on.pose, off.pose)
 
@@ -208,7 +220,7 @@ def test_digit_restarts_free_a_stuck_finger():
     start[:, index] = motions.named_pose(model, "fist")[index]
     kp = model.keypoints(truth)
     plain = track(model, points[None], mask[None], init_pose=start)
-    restarted = track(model, points[None], mask[None], init_pose=start, digit_restarts=True)
+    restarted = track(model, points[None], mask[None], init_pose=start, config=RESTARTS)
     e_plain = mean_keypoint_error(plain.keypoints[0], kp)
     e_restart = mean_keypoint_error(restarted.keypoints[0], kp)
     assert float(e_plain[-1]) > 0.01  # stuck: more than 1 cm mean
@@ -221,5 +233,5 @@ def test_digit_restarts_keep_a_good_track(fist_hull):
     without restarts (up to the rounding of a batch of six), its velocity kept."""
     model, poses, cams, points, mask, *_ = fist_hull
     plain = track(model, points[None], mask[None], init_pose=poses[:1])
-    restarted = track(model, points[None], mask[None], init_pose=poses[:1], digit_restarts=True)
+    restarted = track(model, points[None], mask[None], init_pose=poses[:1], config=RESTARTS)
     torch.testing.assert_close(restarted.keypoints, plain.keypoints, atol=2e-4, rtol=0)

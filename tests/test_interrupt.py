@@ -33,6 +33,7 @@ from torchhand.atomic import (
 from torchhand.data import hdf5
 from torchhand.data.pipeline import simulate_sequence
 from torchhand.data.sequence import read_sequence, write_sequence
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.eval.evaluation import EvalConfig, evaluate
 from torchhand.hand import motions
 from torchhand.observe.simulate import SimulationConfig
@@ -261,7 +262,7 @@ def test_item7_kill_while_the_report_is_written_leaves_no_mixed_report(tmp_path,
     out = tmp_path / "rep"
     # an earlier report in the folder: other settings, and a fourth sequence
     with one_thread():
-        evaluate(EvalConfig(inputs=files, out=str(out), batch_size=1, velocity=False))
+        evaluate(EvalConfig(inputs=files, out=str(out), batch_size=1, track=TrackConfig(recover=True, velocity=False)))
     assert (out / "plots" / "curve_003_d.png").exists() and (out / "results" / "003_d.h5").exists()
     argv = ["eval", *files[:3], "--out", str(out), "--batch-size", "1"]
     p = start(argv, pause=1.0)

@@ -2,8 +2,10 @@ import pytest
 import torch
 
 from torchhand import so3
-from torchhand.estimate.em import ECMConfig
-from torchhand.estimate.tracker import predict_constant_velocity, track
+from torchhand.estimate.em import ECMConfig, ecm
+from torchhand.estimate.initialization import InitConfig
+from torchhand.estimate.track_config import TrackConfig
+from torchhand.estimate.tracker import predict_constant_velocity, sequence_voxel_size, track
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, NUM_JOINTS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
@@ -85,7 +87,7 @@ def test_track_short_sequences_padded(model):
 def test_track_from_keypoints(model):
     gt = motions.wave(model, 50)[:4]
     pts, mask, _ = fill_frames(model, gt)
-    res = track(model, pts[None], mask[None], init_keypoints=model.keypoints(gt[:1]), velocity=True)
+    res = track(model, pts[None], mask[None], init_keypoints=model.keypoints(gt[:1]))
     assert (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean() < 0.002
     with pytest.raises(ValueError):
         track(model, pts[None], mask[None])
@@ -98,8 +100,8 @@ def test_wave_end_to_end(method):
     gt = motions.wave(model, 50)
     pts, mask, _ = fill_frames(model, gt, 0.003)
     # each method with its protocol: the paper's warm start (previous estimate) for the paper's M-step
-    cfg = ECMConfig(method=method)
-    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=cfg, velocity=method == "exact")
+    cfg = TrackConfig(ecm=ECMConfig(method=method), velocity=method == "exact")
+    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=cfg)
     err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert err.mean() < (0.002 if method == "exact" else 0.003)
     assert err.max() < 0.005
@@ -117,11 +119,9 @@ def _wave_frames(model, frames=4, voxel_size=0.005):
 
 
 def test_track_init_auto_matches_the_true_start(model):
-    from torchhand.estimate.initialization import InitConfig
-
     gt, pts, mask = _wave_frames(model, 3)
     ref = track(model, pts[None], mask[None], init_pose=gt[:1])
-    res = track(model, pts[None], mask[None], init="auto", init_config=InitConfig(**_TINY))
+    res = track(model, pts[None], mask[None], init="auto", config=TrackConfig(init=InitConfig(**_TINY)))
     err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     err_ref = (ref.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert (err < 3e-3).all() and (err - err_ref).abs().max() < 1e-3
@@ -130,19 +130,19 @@ def test_track_init_auto_matches_the_true_start(model):
 
 
 def test_track_recovers_after_a_jump(model):
-    from torchhand.estimate.initialization import InitConfig
-
     gt, pts, mask = _wave_frames(model, 5)
     gt[3:, 0] += 0.10  # the hand jumps 10 cm and turns over between frames 2 and 3
     turn = gt.new_tensor([[2.5, 0.0, 0.0]]).expand(2, 3)
     gt[3:, PALM_R] = so3.log(so3.exp(turn) @ so3.exp(gt[3:, PALM_R]))
     pts, mask, _ = fill_frames(model, gt, 0.005)
-    kw = dict(init_pose=gt[:1], init_config=InitConfig(**_TINY))
-    lost = track(model, pts[None], mask[None], **kw)
+    config = TrackConfig(init=InitConfig(**_TINY))
+    lost = track(model, pts[None], mask[None], init_pose=gt[:1], config=config)
     err_lost = (lost.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert err_lost[3] > 0.01 and lost.health[0, 3] < 0  # judged lost, not re-initialised
     assert not lost.reinitialized.any()
-    res = track(model, pts[None], mask[None], recover=True, **kw)
+    res = track(
+        model, pts[None], mask[None], init_pose=gt[:1], config=TrackConfig(init=InitConfig(**_TINY), recover=True)
+    )
     err = (res.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
     assert res.reinitialized[0].tolist() == [False, False, False, True, False]
     assert (err < 3e-3).all() and res.health[0, 3] >= 0
@@ -183,3 +183,17 @@ def test_cli_track_init_auto_on_silhouettes_without_ground_truth(tmp_path, capsy
     assert r["health"].shape == r["reinitialized"].shape == (4,)
     err = (r["keypoints"] - truth).norm(dim=-1).mean(-1)
     assert (err < 0.012).all(), err
+
+
+def test_track_is_a_loop_of_ecm_fits_from_the_previous_pose(model):
+    """Without the velocity (the paper's warm start) tracking is ECM frame after frame, each from the previous
+    frame's pose and mixing weights, at the sequence's voxel size: the tracker against that naive loop."""
+    gt = motions.wave(model, 50)[:4]
+    pts, mask, _ = fill_frames(model, gt)
+    res = track(model, pts[None], mask[None], init_pose=gt[:1], config=TrackConfig(velocity=False))
+    cfg = ECMConfig(voxel_size=sequence_voxel_size(pts[None], mask[None]))
+    pose, lw = model.clamp(gt[:1]), None
+    for t in range(4):
+        pose, lw, info = ecm(model, pts[t : t + 1], mask[t : t + 1], pose, lw, cfg)
+        assert torch.equal(res.pose[0, t], pose[0]) and torch.equal(res.iterations[0, t], info.iterations[0])
+    assert torch.equal(res.weights[0, -1], info.weights[0])

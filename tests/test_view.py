@@ -19,7 +19,7 @@ from torchhand.cli import main
 from torchhand.data import read_result, read_sequence, write_result, write_sequence
 from torchhand.data.pipeline import simulate_sequence
 from torchhand.errors import TorchhandError, TorchhandWarning
-from torchhand.estimate import ECMConfig, track
+from torchhand.estimate import ECMConfig, TrackConfig, track
 from torchhand.hand import motions
 from torchhand.layout import NUM_KEYPOINTS, NUM_SEGMENTS
 from torchhand.observe.simulate import SimulationConfig, simulate_voxels
@@ -56,7 +56,8 @@ def wave(tmp_path_factory):
         write_sequence(tmp / "seq.h5", simulate_sequence(model, motions.wave(model, 50)[:6], config))
     seq = read_sequence(tmp / "seq.h5")
     for method in ("exact", "paper"):
-        res = track(model, seq.points[None], seq.mask[None], init_pose=seq.pose[:1], config=ECMConfig(method=method))
+        tracking = TrackConfig(ecm=ECMConfig(method=method))
+        res = track(model, seq.points[None], seq.mask[None], init_pose=seq.pose[:1], config=tracking)
         write_result(tmp / f"{method}.h5", res.sequence(0), {"method": method, "hand": "default"})
     return tmp
 

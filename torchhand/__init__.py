@@ -43,6 +43,7 @@ _LAZY = {
     "InitInfo": "torchhand.estimate.initialization",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
+    "TrackConfig": "torchhand.estimate.track_config",
     "calibrate_shape": "torchhand.estimate.calibrate",
     "CalibrationConfig": "torchhand.estimate.calibrate",
     "CalibrationInfo": "torchhand.estimate.calibrate",
@@ -60,6 +61,7 @@ if TYPE_CHECKING:
     from torchhand.estimate.health import HealthConfig
     from torchhand.estimate.hull import HullConfig, fit_hull
     from torchhand.estimate.initialization import InitConfig, InitInfo, initialize
+    from torchhand.estimate.track_config import TrackConfig
     from torchhand.estimate.tracker import TrackResult, track
     from torchhand.hand.model import HandModel
     from torchhand.hand.shape import HandShape
@@ -76,6 +78,7 @@ __all__ = [
     "HealthConfig",
     "track",
     "TrackResult",
+    "TrackConfig",
     "initialize",
     "InitConfig",
     "InitInfo",

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 
 from torchhand.atomic import atomic_write_text
 from torchhand.errors import check_device, check_output
-from torchhand.estimate import ECMConfig, track
+from torchhand.estimate import ECMConfig, TrackConfig, track
 from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME, mean_keypoint_error, summarize
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -76,9 +76,8 @@ def run_demo(config: DemoConfig) -> dict:
             steps.set_postfix_str(f"{variant}, {method}")
             t0 = time.perf_counter()
             # the paper's method with the paper's warm start (previous estimate); ours with the default prediction
-            res = track(
-                model, p[None], m[None], init_pose=gt[:1], config=ECMConfig(method=method), velocity=method == "exact"
-            )
+            protocol = TrackConfig(ecm=ECMConfig(method=method), velocity=method == "exact")
+            res = track(model, p[None], m[None], init_pose=gt[:1], config=protocol)
             sec = time.perf_counter() - t0
             s = summarize(res.keypoints[0], model.keypoints(gt), res.pose[0], gt)
             tracks[(variant, method)] = res

@@ -39,6 +39,7 @@ from benchmarks.timing import (
 from benchmarks.workloads import RandomFrames, keypoint_error_mm
 from torchhand.errors import TorchhandError
 from torchhand.estimate.em import ECMConfig, ecm
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
 from torchhand.eval.metrics import PAPER_SECONDS_PER_FRAME
 from torchhand.hand import motions
@@ -151,8 +152,8 @@ def side_by_side(rows: list[dict], keys: tuple[str, ...], value: str = "ms_per_f
 def track_with_protocol(model: HandModel, points, mask, init, method: str, outliers: bool = True):
     """:func:`~torchhand.estimate.tracker.track` with one method's protocol: ``exact`` starts frames from a
     constant-velocity prediction (the tracker's default), ``paper`` from the previous estimate, as the paper."""
-    cfg = ECMConfig(method=method, outliers=outliers)
-    return track(model, points, mask, init_pose=init, config=cfg, velocity=method == "exact")
+    cfg = TrackConfig(ecm=ECMConfig(method=method, outliers=outliers), velocity=method == "exact")
+    return track(model, points, mask, init_pose=init, config=cfg)
 
 
 def bench_sequences(model: HandModel, config: EcmBenchConfig) -> list[dict]:

@@ -46,6 +46,7 @@ from benchmarks.workloads import keypoint_error_mm
 from torchhand import so3
 from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm
 from torchhand.estimate.initialization import InitConfig, initialize, mirror_model
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
 from torchhand.hand import motions
 from torchhand.hand.model import HandModel
@@ -212,8 +213,9 @@ def _sequence_rows(model: HandModel, config: InitBenchConfig) -> list[dict]:
         per = [_solids(model, p, config.voxel_size) if kind == "solids" else _hulls(model, p, config) for p in seqs]
         pts = pad_stack([p for p, _ in per], 0.0, ragged=2)
         mask = pad_stack([m for _, m in per], False, ragged=2)
-        auto = track(model, pts, mask, init="auto", recover=True)
-        ref = track(model, pts, mask, init_pose=truth[:, 0], recover=True)
+        recovering = TrackConfig(recover=True)
+        auto = track(model, pts, mask, init="auto", config=recovering)
+        ref = track(model, pts, mask, init_pose=truth[:, 0], config=recovering)
         e_auto, e_ref = _track_error(model, auto, kp), _track_error(model, ref, kp)
         for s, name in enumerate(names):
             rows.append(
@@ -262,7 +264,7 @@ def _recovery(model: HandModel, config: InitBenchConfig) -> list[dict]:
     kp = model.keypoints(truth)
     rows = []
     for recover in (True, False):
-        res = track(model, pts[None], mask[None], init_pose=truth[:1], recover=recover)
+        res = track(model, pts[None], mask[None], init_pose=truth[:1], config=TrackConfig(recover=recover))
         err = _track_error(model, res, kp[None])[0]
         after = err[first + count :]
         good = (after < 5.0).nonzero()

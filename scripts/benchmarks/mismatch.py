@@ -41,8 +41,9 @@ import torch
 from benchmarks.calibrate import scaled_hand
 from benchmarks.suite import Suite, SuiteConfig, check_positive
 from benchmarks.timing import check_device, print_table, print_targets
-from torchhand.estimate.calibrate import CalibrationConfig, calibrate_shape
+from torchhand.estimate.calibrate import CalibrationConfig, track_and_calibrate
 from torchhand.estimate.em import ECMConfig, ecm
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import fist_closing, wave
@@ -113,15 +114,21 @@ def _fits(data: str, hand: str, model: HandModel, truth_model: HandModel, poses,
         rows.append(_row(data, name, hand, _error_mm(model, model.keypoints(fit), kp), info.iterations,
                          time.perf_counter() - t0))  # fmt: skip
     low = ECMConfig.low_lag()
-    variants = [("today", {}), ("low-lag", {"config": low}), ("restarts", {"digit_restarts": True})]
+    variants = [
+        ("today", TrackConfig()),
+        ("low-lag", TrackConfig(ecm=low)),
+        ("restarts", TrackConfig(digit_restarts=True)),
+    ]
     if centers is not None:
-        variants += [("hull-aware", {"camera_centers": centers}),
-                     ("hull-aware + low-lag", {"camera_centers": centers, "config": low}),
-                     ("hull-aware + low-lag + restarts", {"camera_centers": centers, "config": low,
-                                                          "digit_restarts": True})]  # fmt: skip
-    for name, kw in variants:
+        variants += [
+            ("hull-aware", TrackConfig(hull_aware=True)),
+            ("hull-aware + low-lag", TrackConfig(ecm=low, hull_aware=True)),
+            ("hull-aware + low-lag + restarts", TrackConfig(ecm=low, hull_aware=True, digit_restarts=True)),
+        ]
+    for name, cfg in variants:
         t0 = time.perf_counter()
-        res = track(model, points[None], mask[None], init_pose=poses[:1], **kw)
+        hull = {"camera_centers": centers} if cfg.hull_aware else {}
+        res = track(model, points[None], mask[None], init_pose=poses[:1], config=cfg, **hull)
         rows.append(_row(data, name, hand, _error_mm(model, res.keypoints[0], kp), res.iterations[0],
                          time.perf_counter() - t0))  # fmt: skip
     return rows
@@ -136,9 +143,10 @@ def _calibrated(model: HandModel, points, mask, poses, frames: int, centers, ite
     """Track with ``model``, calibrate on ``frames`` tracked frames (as ``track --calibrate``); the calibrated
     hand's model and the calibration's seconds."""
     t0 = time.perf_counter()
-    first = track(model, points[None], mask[None], init_pose=poses[:1], camera_centers=centers)
-    cfg = CalibrationConfig(frames=frames, occupancy_iters=iters)
-    shape, _ = calibrate_shape(model, points, mask, poses=first.pose[0], config=cfg)
+    shape, _ = track_and_calibrate(
+        model, points[None], mask[None], poses[:1], config=TrackConfig(hull_aware=centers is not None),
+        camera_centers=centers, calibration=CalibrationConfig(frames=frames, occupancy_iters=iters),
+    )  # fmt: skip
     return HandModel.from_shape(shape).to(model.device), time.perf_counter() - t0
 
 

@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from torchhand.cli.common import CliError, add_fit_flags, add_hand_choice, check_voxel_size, print_frame_flags
+from torchhand.cli.common import (
+    CliError,
+    add_hand_choice,
+    add_track_flags,
+    check_voxel_size,
+    print_frame_flags,
+    track_config,
+)
 
 HELP = "track many sequence files and score them against ground truth -> REPORT_DIR"
 
@@ -13,27 +20,19 @@ HELP = "track many sequence files and score them against ground truth -> REPORT_
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="+", metavar="SEQ.h5|DIR", help="sequence files, or folders of *.h5 files")
     p.add_argument("--out", required=True, metavar="REPORT_DIR", help="report folder (report.json, CSV, plots)")
-    p.add_argument("--method", choices=["exact", "paper"], default="exact")
     p.add_argument(
         "--init",
         choices=["pose", "keypoints", "auto"],
         default="pose",
         help="frame 0 from the true pose or keypoints, or auto (multi-start, no ground truth used)",
     )
-    p.add_argument("--no-recover", action="store_true", help="do not re-initialise frames judged lost")
     p.add_argument("--device", default="cpu", help="cpu or cuda; under torchrun with CUDA: cuda:LOCAL_RANK")
-    p.add_argument("--no-outliers", action="store_true", help="no uniform outlier component")
-    p.add_argument(
-        "--no-velocity",
-        action="store_true",
-        help="start each frame from the previous pose, not a constant-velocity one",
-    )
     p.add_argument("--dtype", choices=["float64", "float32"], default="float64",
                    help="float64 (default) makes results independent of batching; float32 is faster")  # fmt: skip
     p.add_argument("--batch-size", type=int, default=32, help="sequences tracked together (0: all)")
     p.add_argument("--voxel-size", type=float, default=0.003, help="for carving files without /points")
     add_hand_choice(p)
-    add_fit_flags(p)
+    add_track_flags(p)
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument(
         "--resume",
@@ -49,12 +48,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--batch-size must be >= 0, got {args.batch_size}")
     check_voxel_size(args.voxel_size)
     cfg = EvalConfig(
-        inputs=list(args.inputs), out=args.out, method=args.method, outliers=not args.no_outliers, init=args.init,
-        recover=not args.no_recover, velocity=not args.no_velocity, device=args.device, dtype=args.dtype,
-        batch_size=args.batch_size,
-        voxel_size=args.voxel_size, hand=args.hand, side=args.side, override_hand=args.override_hand,
-        plots=not args.no_plots, resume=args.resume, hull_aware=args.hull_aware, low_lag=args.low_lag,
-        digit_restarts=args.digit_restarts,
+        inputs=list(args.inputs), out=args.out, track=track_config(args), init=args.init, device=args.device,
+        dtype=args.dtype, batch_size=args.batch_size, voxel_size=args.voxel_size, hand=args.hand, side=args.side,
+        override_hand=args.override_hand, plots=not args.no_plots, resume=args.resume,
     )  # fmt: skip
     report = evaluate(cfg)
     if report is None:  # a torchrun process other than rank 0

@@ -5,7 +5,8 @@
 - :func:`load_for_tracking` reads a sequence file, checks it holds what the task needs (the ground truth of the
   start, the keypoints for scoring), and carves its silhouettes into voxels when it has no ``/points``;
 - :func:`stack_inputs` pads one or more loaded sequences into the tracker's ``points (S, T, N, 3)``,
-  ``mask (S, T, N)`` and the frame-0 start (``init_pose (S, 27)`` or ``init_keypoints (S, 21, 3)``);
+  ``mask (S, T, N)`` and the frame-0 start (``init_pose (S, 27)`` or ``init_keypoints (S, 21, 3)``), and
+  :func:`stack_camera_centers` their cameras' centres ``(S, C, 3)`` for hull-aware tracking;
 - :func:`carve_sequence` is the carving (:func:`torchhand.observe.simulate.visual_hull` of the file's
   silhouettes and cameras), :func:`with_carved_voxels` the sequence with those voxels in place of its own;
 - :func:`simulate_sequence` builds a whole sequence file's content from simulated observations;
@@ -52,6 +53,7 @@ __all__ = [
     "default_init",
     "load_for_tracking",
     "stack_inputs",
+    "stack_camera_centers",
     "carve_sequence",
     "with_carved_voxels",
     "simulate_sequence",
@@ -372,7 +374,7 @@ def load_for_tracking(
 
 
 def stack_inputs(
-    items: list[TrackInput], init: Init, device, dtype: torch.dtype
+    items: list[TrackInput], init: Init, device, dtype: torch.dtype, hull_aware: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
     """The tracker's inputs for several loaded sequences, on ``device`` in ``dtype``.
 
@@ -380,7 +382,11 @@ def stack_inputs(
         ``points (S, T, N, 3)`` and ``mask (S, T, N)`` (the longest sequence, the largest voxel set, N >= 1;
         padding masked out: shorter sequences end in empty frames), and the keyword arguments of
         :func:`torchhand.estimate.track` for frame 0's start: ``{"init_pose": (S, 27)}`` or
-        ``{"init_keypoints": (S, 21, 3)}`` from each sequence's ground truth, or ``{"init": "auto"}``.
+        ``{"init_keypoints": (S, 21, 3)}`` from each sequence's ground truth, or ``{"init": "auto"}``; with
+        ``hull_aware`` (``TrackConfig.hull_aware``) also ``"camera_centers"`` (:func:`stack_camera_centers`).
+
+    Raises:
+        ObservationError: ``hull_aware`` and a sequence has no cameras.
     """
     points = pad_stack([it.points.to(dtype) for it in items], 0.0, ragged=2, min_size=(0, 1)).to(device)
     mask = pad_stack([it.mask for it in items], False, ragged=2, min_size=(0, 1)).to(device)
@@ -390,7 +396,29 @@ def stack_inputs(
         start = {"init_pose": torch.stack([it.sequence.pose[0] for it in items]).to(device, dtype)}
     else:
         start = {"init_keypoints": torch.stack([it.sequence.keypoints[0] for it in items]).to(device, dtype)}
+    if hull_aware:
+        start["camera_centers"] = stack_camera_centers(items, device, dtype)
     return points, mask, start
+
+
+def stack_camera_centers(items: list[TrackInput], device, dtype: torch.dtype) -> torch.Tensor:
+    """The centres ``(S, C, 3)`` of the cameras of loaded sequences, for hull-aware tracking
+    (:func:`torchhand.estimate.track` ``camera_centers``), on ``device`` in ``dtype`` (computed in float64). A
+    sequence with fewer cameras than the most repeats its first camera (a repeated camera changes no hull test).
+
+    Raises:
+        ObservationError: a sequence has no cameras.
+    """
+    centers = []
+    for it in items:
+        if it.sequence.cameras is None or it.sequence.cameras.num_cameras == 0:
+            raise ObservationError(
+                f"{it.path}: hull-aware tracking needs the cameras' centres, the file has no cameras"
+            )
+        centers.append(it.sequence.cameras.to(dtype=torch.float64).centers())
+    C = max(c.shape[0] for c in centers)
+    padded = [torch.cat([c, c[:1].expand(C - c.shape[0], 3)]) for c in centers]
+    return torch.stack(padded).to(device=device, dtype=dtype)
 
 
 def simulate_sequence(

@@ -23,6 +23,7 @@ _LAZY = {
     "HealthConfig": "torchhand.estimate.health",
     "track": "torchhand.estimate.tracker",
     "TrackResult": "torchhand.estimate.tracker",
+    "TrackConfig": "torchhand.estimate.track_config",
     "calibrate_shape": "torchhand.estimate.calibrate",
     "CalibrationConfig": "torchhand.estimate.calibrate",
     "CalibrationInfo": "torchhand.estimate.calibrate",
@@ -38,6 +39,7 @@ if TYPE_CHECKING:
     from torchhand.estimate.health import HealthConfig
     from torchhand.estimate.hull import HullConfig, fit_hull, hull_phantoms
     from torchhand.estimate.initialization import InitConfig, InitInfo, initialize
+    from torchhand.estimate.track_config import TrackConfig
     from torchhand.estimate.tracker import TrackResult, track
 
 __all__ = list(_LAZY)

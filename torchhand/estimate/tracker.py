@@ -11,9 +11,10 @@ from tqdm.auto import tqdm
 from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.em import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
-from torchhand.estimate.health import FrameHealth, HealthConfig, HealthMonitor
-from torchhand.estimate.hull import HullConfig, camera_centers_for, fit_hull, predicted_phantoms
-from torchhand.estimate.initialization import InitConfig, initialize
+from torchhand.estimate.health import FrameHealth, HealthMonitor
+from torchhand.estimate.hull import camera_centers_for, fit_hull, predicted_phantoms
+from torchhand.estimate.initialization import initialize
+from torchhand.estimate.track_config import TrackConfig, TrackConfigError
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import DIGIT_JOINTS
 from torchhand.layout import DIGITS, NUM_KEYPOINTS, NUM_PARAMS, PALM_R, PALM_T
@@ -153,17 +154,12 @@ def track(
     points: torch.Tensor,
     mask: torch.Tensor,
     init_pose: torch.Tensor | None = None,
+    *,
     init_keypoints: torch.Tensor | None = None,
-    config: ECMConfig | None = None,
-    velocity: bool = True,
-    progress: bool = False,
     init: str | None = None,
-    init_config: InitConfig | None = None,
-    recover: bool = False,
-    health: HealthConfig | None = None,
+    config: TrackConfig | None = None,
     camera_centers: torch.Tensor | None = None,
-    hull: HullConfig | None = None,
-    digit_restarts: bool = False,
+    progress: bool = False,
 ) -> TrackResult:
     """Track S sequences of T voxel frames together.
 
@@ -174,37 +170,52 @@ def track(
         init_pose: ``(S, 27)`` pose of frame 0's start; or init_keypoints: ``(S, 21, 3)``, fitted by
             :meth:`HandModel.fit_keypoints`. Either is cast to the model's dtype.
         init: ``"auto"`` instead of either: each sequence's first frame with voxels is fitted without a start by
-            :func:`~torchhand.estimate.initialization.initialize` (with ``init_config``; its final ECM settings are
-            ``config``), and tracking goes on from there.
-        config: the ECM settings. velocity: start each frame from a constant-velocity prediction of the two
-            previous poses (``False``: from the previous pose, the paper's warm start). progress: show a progress
-            bar over frames.
-        recover: re-initialise a frame judged lost (health score below 0, :mod:`torchhand.estimate.health` with
-            ``health``): :func:`~torchhand.estimate.initialization.initialize` with the motion prediction as one of its
-            hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next frame
-            starts from it without a velocity. Off by default (the health score is computed anyway); the check
-            reads one flag per frame from the device.
-        camera_centers: ``(C, 3)`` or ``(S, C, 3)``, the centres of the cameras that carved the voxels (visual
-            hulls): each frame is fitted hull-aware (:func:`~torchhand.estimate.hull.fit_hull` with ``hull``), the
-            voxels that the start pose's own visual hull holds outside its solid (the phantom volume between
-            curled fingers) left out. For filled solids it changes little; leave it None for them. The health
-            score and a re-initialisation (``recover``) then see the voxels the fit explained (without the
-            phantoms), so that both candidates of a lost frame are scored on the same voxels.
-        digit_restarts: fit every frame from six starts, the motion prediction and the prediction with one digit
-            reset to the rest pose (:func:`digit_hypotheses`), batched, and keep the fit of the highest
-            log-likelihood if it beats the start's fit by ``RESTART_MARGIN`` nats per voxel: a digit caught in
-            a wrong basin (a thumb left folded in a hull's bulk over the palm after it straightened) is
-            restarted. Six times the ECM work per frame. With ``camera_centers`` the
-            phantoms are those of the prediction for all six (``hull.passes`` is not used), so that the fits are
-            scored on the same voxels. After a restart is chosen, the next frame starts without a velocity.
+            :func:`~torchhand.estimate.initialization.initialize` (with :meth:`TrackConfig.init_config`), and
+            tracking goes on from there.
+        config: how to track (:class:`~torchhand.estimate.track_config.TrackConfig`; default ``TrackConfig()``):
+            the ECM settings, the start of each frame (``velocity``), recovery, digit restarts, the hull-aware fit.
+            Not changed: the tracker works on copies.
+        camera_centers: ``(C, 3)`` or ``(S, C, 3)``, the centres of the cameras that carved the voxels; needed by,
+            and only allowed with, ``config.hull_aware``.
+        progress: show a progress bar over frames.
+
+    Each frame is fitted once from its start (the previous pose, or with ``config.velocity`` a constant-velocity
+    prediction of the two previous poses), in one of three ways:
+
+    - plain: :func:`~torchhand.estimate.em.ecm`;
+    - hull-aware (``config.hull_aware``): :func:`~torchhand.estimate.hull.fit_hull` with ``config.hull``, the
+      voxels that the start pose's own visual hull holds outside its solid (the phantom volume between curled
+      fingers) left out. For filled solids it changes little. The health score and a re-initialisation then see
+      the voxels the fit explained (without the phantoms), so that both candidates of a lost frame are scored on
+      the same voxels;
+    - digit restarts (``config.digit_restarts``): ECM from six starts, the start and the start with one digit
+      reset to the rest pose (:func:`digit_hypotheses`), batched; the fit of the highest log-likelihood is kept
+      if it beats the start's fit by ``RESTART_MARGIN`` nats per voxel: a digit caught in a wrong basin (a thumb
+      left folded in a hull's bulk over the palm after it straightened) is restarted. Hull-aware, the phantoms
+      are those of the start for all six (``hull.passes`` is not used), so that the fits are scored on the same
+      voxels. After a restart is chosen, the next frame starts without a velocity.
+
+    With ``config.recover`` a frame judged lost (health score below 0, :mod:`torchhand.estimate.health` with
+    ``config.health``) is re-initialised: :func:`~torchhand.estimate.initialization.initialize` with the start as
+    one of its hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next
+    frame starts from it without a velocity (the health score is computed anyway; the check reads one flag per
+    frame from the device).
 
     Returns:
-        A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.voxel_size`` is given,
+        A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.ecm.voxel_size`` is given,
         each sequence's voxel size is estimated once (:func:`sequence_voxel_size`); it sets the occupied outlier
         density and the ``sparse`` flag. Nothing depends on where the data lie: each sequence is tracked shifted
         by :func:`sequence_offset` (exact), every frame fitted centred on its voxels (see
         :func:`~torchhand.estimate.em.ecm`).
+
+    Raises:
+        ShapeError, DTypeError, DeviceError: malformed inputs. ValueError: not exactly one of ``init_pose``,
+        ``init_keypoints`` and ``init="auto"``. TrackConfigError: ``config`` not a TrackConfig, or camera centres
+        without ``hull_aware`` (or the reverse).
     """
+    config = TrackConfig() if config is None else config
+    if not isinstance(config, TrackConfig):
+        raise TrackConfigError(f"track: config: expected a TrackConfig, got {type(config).__name__}")
     check_tensor(points, "S T N 3", "points")
     check_mask(mask, points)
     check_same_device(points, mask, model.lower, names=("points", "mask", "model"))
@@ -217,6 +228,12 @@ def track(
     given = (init_pose is not None) + (init_keypoints is not None) + (init is not None)
     if given != 1:
         raise ValueError("track: give exactly one of init_pose (S, 27), init_keypoints (S, 21, 3) or init='auto'")
+    if config.hull_aware != (camera_centers is not None):
+        raise TrackConfigError(
+            "track: hull_aware needs camera_centers (C, 3) or (S, C, 3)"
+            if config.hull_aware
+            else "track: camera_centers are only used hull-aware (TrackConfig(hull_aware=True))"
+        )
     if init_pose is not None:
         check_tensor(init_pose, f"S {NUM_PARAMS}", "init_pose")
         if init_pose.shape[0] != S:
@@ -230,11 +247,12 @@ def track(
     # track near the origin: every frame shifted by its sequence's offset (frame by frame, no copy of the whole
     # sequence), added back to the results at the end
     offset = sequence_offset(points, mask)  # (S, 3)
-    config = config or ECMConfig()
-    if config.voxel_size is None:
-        # the voxel spacing is a property of the sequence: estimate it once, from its first frame with voxels
-        config = dataclasses.replace(config, voxel_size=sequence_voxel_size(points, mask))
-    init_config = dataclasses.replace(init_config or InitConfig(), ecm=config)
+    voxel_size = None  # the voxel spacing is a property of the sequence: estimated once, from its first voxels
+    if config.ecm.voxel_size is None or (config.init.ecm is not None and config.init.ecm.voxel_size is None):
+        voxel_size = sequence_voxel_size(points, mask)
+    ecm_config = _with_voxel_size(config.ecm, voxel_size)
+    init_config = config.init_config(ecm_config)
+    init_config = dataclasses.replace(init_config, ecm=_with_voxel_size(init_config.ecm, voxel_size))
     if camera_centers is not None:
         camera_centers = camera_centers_for(camera_centers, S, model) - offset[:, None]
     if init_pose is not None:
@@ -245,38 +263,25 @@ def track(
     else:
         first_pts, first_mask = _first_frames(points, mask)
         pose, _, _ = initialize(model, first_pts - offset[:, None], first_mask, init_config)
-    monitor = HealthMonitor(model, S, health)
+    monitor = HealthMonitor(model, S, config.health)
     log_weights = None
     prev2 = None
     keys = ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights", "health", "reinitialized")
     out = {k: [] for k in keys}
     for t in tqdm(range(T), desc="tracking", unit="frame", disable=not progress, leave=False):
         start = pose
-        if velocity and prev2 is not None:
+        if config.velocity and prev2 is not None:
             start = predict_constant_velocity(model, pose, prev2)
         pts_t, mask_t = points[:, t] - offset[:, None], mask[:, t]
-        fit_mask = mask_t  # the voxels the fit explains: hull-aware, without the phantoms
-        restarted = None
-        if digit_restarts:
-            phantom = None
-            if camera_centers is not None:
-                phantom = predicted_phantoms(model, start, pts_t, mask_t, camera_centers, config, hull or HullConfig())
-                fit_mask = mask_t & ~phantom
-            new_pose, new_lw, info, chosen = _fit_restarts(model, pts_t, mask_t, start, log_weights, config, phantom)
-            restarted = chosen > 0
-        elif camera_centers is None:
-            new_pose, new_lw, info = ecm(model, pts_t, mask_t, start, log_weights, config)
-        else:
-            new_pose, new_lw, info, phantom = fit_hull(
-                model, pts_t, mask_t, start, camera_centers, log_weights, config, hull
-            )
-            fit_mask = mask_t & ~phantom
+        new_pose, new_lw, info, fit_mask, restarted = _fit_frame(
+            model, pts_t, mask_t, start, log_weights, config, ecm_config, camera_centers
+        )
         # a frame not fitted (empty or sparse) keeps the previous pose (not the prediction) and its weights
         skip = info.empty | info.sparse
         n_valid = mask_t.sum(-1)
         h = monitor.check(pts_t, fit_mask, new_pose, ~skip)
         reinit = torch.zeros_like(skip)
-        if recover and bool(h.lost.any()):
+        if config.recover and bool(h.lost.any()):
             new_pose, new_lw, info, h, reinit = _recover(
                 model, pts_t, fit_mask, start, new_pose, new_lw, info, h, monitor, n_valid, ~skip, init_config
             )
@@ -285,7 +290,7 @@ def track(
         if log_weights is not None:
             new_lw = torch.where(skip[:, None], log_weights, new_lw)
         prev2, pose, log_weights = pose, new_pose, new_lw
-        if recover and bool(reinit.any()):
+        if config.recover and bool(reinit.any()):
             prev2 = torch.where(reinit[:, None], pose, prev2)  # no velocity across a re-initialisation
         if restarted is not None:
             prev2 = torch.where((restarted & ~skip)[:, None], pose, prev2)  # nor across a digit restart
@@ -302,6 +307,35 @@ def track(
     kp = model.keypoints(stacked["pose"]) + offset[:, None, None]
     stacked["pose"][..., PALM_T] += offset[:, None]
     return TrackResult(keypoints=kp, **stacked)
+
+
+def _with_voxel_size(config: ECMConfig, voxel_size: torch.Tensor | None) -> ECMConfig:
+    """``config`` with the sequences' ``voxel_size (S,)`` where it has none (a copy; the caller's is kept)."""
+    if config.voxel_size is None and voxel_size is not None:
+        return dataclasses.replace(config, voxel_size=voxel_size)
+    return config
+
+
+def _fit_frame(model, pts, mask, start, log_weights, config: TrackConfig, ecm_config: ECMConfig, camera_centers):
+    """One time step's fit of ``pts (S, N, 3)``, ``mask (S, N)`` from ``start (S, 27)``, as ``config`` says (plain
+    ECM, hull-aware, or with digit restarts; see :func:`track`). Returns the pose ``(S, 27)``, log weights
+    ``(S, K)``, ECM info, the voxels the fit explained ``(S, N)`` (without the phantoms when hull-aware) and, with
+    digit restarts, the flags ``(S,)`` of the frames restarted (else None)."""
+    phantom = None
+    restarted = None
+    if config.digit_restarts:
+        if config.hull_aware:
+            phantom = predicted_phantoms(model, start, pts, mask, camera_centers, ecm_config, config.hull)
+        pose, lw, info, chosen = _fit_restarts(model, pts, mask, start, log_weights, ecm_config, phantom)
+        restarted = chosen > 0
+    elif config.hull_aware:
+        pose, lw, info, phantom = fit_hull(
+            model, pts, mask, start, camera_centers, log_weights, ecm_config, config.hull
+        )
+    else:
+        pose, lw, info = ecm(model, pts, mask, start, log_weights, ecm_config)
+    fit_mask = mask if phantom is None else mask & ~phantom
+    return pose, lw, info, fit_mask, restarted
 
 
 def _recover(model, pts, mask, start, pose, log_weights, info, h: FrameHealth, monitor, n_valid, fitted, init_config):

@@ -54,7 +54,7 @@ from pathlib import Path
 import torch
 
 from torchhand.errors import FileFormatError, TorchhandError, check_device, check_output
-from torchhand.estimate import ECMConfig
+from torchhand.estimate.track_config import TrackConfig
 from torchhand.eval.report import (
     REPORT_FORMAT,
     RESULTS_FOLDER,
@@ -91,12 +91,13 @@ class EvalConfig:
     Attributes:
         inputs: sequence files and folders (a folder stands for its ``*.h5``, sorted by name).
         out: the report folder.
-        method, outliers: the ECM M-step (``"exact"`` / ``"paper"``) and the uniform outlier component.
+        track: how every sequence is tracked (:class:`~torchhand.estimate.track_config.TrackConfig`; default
+            ``TrackConfig(recover=True)``, as ``torchhand eval``). With ``track.hull_aware`` each file's camera
+            centres are used (:func:`torchhand.data.pipeline.stack_camera_centers`; sequences with fewer cameras
+            than their batch's most repeat one).
         init: start frame 0 from the ground-truth ``"pose"``, from the ground-truth ``"keypoints"`` (fitted), or
             ``"auto"`` (no ground truth: :func:`torchhand.estimate.initialization.initialize`); None: per file, its
             :func:`torchhand.data.pipeline.default_init` (a batch holds sequences of one start).
-        recover: re-initialise frames judged lost (:func:`torchhand.estimate.track` ``recover``).
-        velocity: start each frame from a constant-velocity prediction (else from the previous pose).
         device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``; under torchrun with CUDA each rank uses ``cuda:LOCAL_RANK``.
         dtype: ``"float64"`` (results independent of batching) or ``"float32"``.
         batch_size: sequences per :func:`track` call (0: all of a process's sequences in one call).
@@ -106,19 +107,12 @@ class EvalConfig:
         plots: write the PNG plots.
         failure_threshold: metres, see :func:`torchhand.eval.metrics.failure_rate`.
         resume: reuse the stored result of every sequence whose input file and settings match (module docstring).
-        hull_aware: the voxels are visual hulls: track hull-aware with each file's camera centres
-            (:mod:`torchhand.estimate.hull`; sequences with fewer cameras than their batch's most repeat one).
-        low_lag: track with ``ECMConfig.low_lag()`` (EM stops on the pose step alone).
-        digit_restarts: track with digit restarts (:func:`torchhand.estimate.track` ``digit_restarts``).
     """
 
     inputs: list[str] = field(default_factory=list)
     out: str = "eval"
-    method: str = "exact"
-    outliers: bool = True
+    track: TrackConfig = field(default_factory=lambda: TrackConfig(recover=True))
     init: str | None = "pose"
-    recover: bool = True
-    velocity: bool = True
     device: str = "cpu"
     dtype: str = "float64"
     batch_size: int = 32
@@ -129,9 +123,6 @@ class EvalConfig:
     plots: bool = True
     failure_threshold: float = 0.020
     resume: bool = False
-    hull_aware: bool = False
-    low_lag: bool = False
-    digit_restarts: bool = False
 
     def __post_init__(self):
         if self.init not in ("pose", "keypoints", "auto", None):
@@ -142,9 +133,8 @@ class EvalConfig:
             raise TorchhandError(f"batch_size: expected >= 0 (0 = all), got {self.batch_size}")
         if not self.voxel_size > 0:
             raise TorchhandError(f"voxel_size: expected > 0, got {self.voxel_size}")
-        ECMConfig(method=self.method)  # validates the method
-        if self.hull_aware and not self.outliers:
-            raise TorchhandError("hull_aware: needs the outlier component (outliers=True)")
+        if not isinstance(self.track, TrackConfig):
+            raise TorchhandError(f"track: expected a TrackConfig, got {type(self.track).__name__}")
 
 
 def find_sequences(inputs: list[str | os.PathLike]) -> list[Path]:
@@ -188,28 +178,22 @@ def input_identity(path: str | os.PathLike) -> dict[str, int | str]:
 
 def result_settings(config: EvalConfig) -> dict[str, object]:
     """What a sequence's tracked result depends on besides its input file, as stored with the result and compared
-    by ``resume``: the ECM method, outliers, init, velocity, dtype, the carving voxel size, the hand asked for
-    (SHA-256 of its URDF, or None), the side and ``override_hand``, the device type and the package version (the
-    hand a file records is part of the file). Not the batch size, the plots or the failure threshold (the
-    metrics are computed from the results every time)."""
+    by ``resume``: every tracking setting (``track``: :meth:`TrackConfig.to_dict`), init, dtype, the carving voxel
+    size, the hand asked for (SHA-256 of its URDF, or None), the side and ``override_hand``, the device type and
+    the package version (the hand a file records is part of the file). Not the batch size, the plots or the
+    failure threshold (the metrics are computed from the results every time)."""
     from torchhand.data.pipeline import HandSpec
     from torchhand.version import __version__
 
     asked = HandSpec.load(config.hand, config.side or "right") if config.hand else None
     return {
-        "method": config.method,
-        "outliers": bool(config.outliers),
+        "track": config.track.to_dict(),
         "init": config.init,
-        "recover": bool(config.recover),
-        "velocity": bool(config.velocity),
         "dtype": config.dtype,
         "voxel_size": float(config.voxel_size),
         "hand_urdf_sha256": None if asked is None else hashlib.sha256(asked.urdf.encode("utf-8")).hexdigest(),
         "side": config.side,
         "override_hand": bool(config.override_hand),
-        "hull_aware": bool(config.hull_aware),
-        "low_lag": bool(config.low_lag),
-        "digit_restarts": bool(config.digit_restarts),
         "device": torch.device(config.device).type,
         "torchhand": __version__,
     }
@@ -225,19 +209,11 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
     from torchhand.estimate import track
 
     dev = model.device
-    points, mask, start = stack_inputs(items, items[0].init, dev, model.dtype)
-    ecm_config = ECMConfig(method=config.method, outliers=config.outliers)
-    if config.low_lag:
-        ecm_config = ECMConfig.low_lag(method=config.method, outliers=config.outliers)
-    if config.hull_aware:
-        start = {**start, "camera_centers": _camera_centers(items, dev, model.dtype)}
+    points, mask, start = stack_inputs(items, items[0].init, dev, model.dtype, hull_aware=config.track.hull_aware)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     t0 = time.perf_counter()
-    res = track(
-        model, points, mask, config=ecm_config, velocity=config.velocity, recover=config.recover,
-        digit_restarts=config.digit_restarts, **start,
-    )  # fmt: skip
+    res = track(model, points, mask, config=config.track, **start)
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
     seconds = time.perf_counter() - t0
@@ -246,19 +222,6 @@ def _track_batch(model, items: list, config: EvalConfig) -> tuple[list, float]:
         T = it.num_frames
         out.append(type(res)(**{f.name: getattr(res, f.name)[s : s + 1, :T].cpu() for f in dataclasses.fields(res)}))
     return out, seconds
-
-
-def _camera_centers(items: list, device, dtype) -> torch.Tensor:
-    """The camera centres ``(S, C, 3)`` of loaded sequences; a sequence with fewer than the most cameras repeats
-    its first (a repeated camera changes no hull test)."""
-    centers = []
-    for it in items:
-        if it.sequence.cameras is None:
-            raise TorchhandError(f"hull_aware: {it.path} has no cameras")
-        centers.append(it.sequence.cameras.to(dtype=torch.float64).centers())
-    C = max(c.shape[0] for c in centers)
-    padded = [torch.cat([c, c[:1].expand(C - c.shape[0], 3)]) for c in centers]
-    return torch.stack(padded).to(device=device, dtype=dtype)
 
 
 def _stored_record(index: int, path: Path, identity: dict, settings: str, config: EvalConfig) -> SequenceRecord | None:
@@ -346,8 +309,9 @@ def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) 
             name = sequence_name(index, it.path)
             mean_voxels = float(it.mask.sum(-1).double().mean())
             attrs = {
-                **it.hand.attrs(), "method": config.method, "init": it.init, "outliers": int(config.outliers),
-                "velocity": int(config.velocity), "dtype": config.dtype, "source": it.path,
+                **it.hand.attrs(), "method": config.track.ecm.method, "init": it.init,
+                "outliers": int(config.track.ecm.outliers), "velocity": int(config.track.velocity),
+                "dtype": config.dtype, "source": it.path,
                 "input_size": identity["size"], "input_mtime_ns": identity["mtime_ns"],
                 "input_sha256": identity["sha256"], "settings": settings, "carved": int(it.carved),
                 "mean_voxels": mean_voxels, "batch": batch_no, "batch_seconds": dt, "batch_frames": frames,
@@ -426,7 +390,7 @@ def evaluate(config: EvalConfig) -> dict | None:
         records: list[Record] = []
         seconds = 0.0
         try:
-            local = EvalConfig(**{**asdict(config), "device": device})
+            local = dataclasses.replace(config, device=device)
             records, seconds = _track_shard(_hand_models(dtype, device), shard(files, place), local)
         except Exception as e:  # under torchrun: report it to the other processes instead of leaving them waiting
             if place.world_size == 1:

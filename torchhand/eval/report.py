@@ -22,7 +22,7 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -181,9 +181,9 @@ def build_report(
     machine: dict,
 ) -> dict:
     """The report dict (without ``plots`` and ``files``): format, machine, settings (``config``, an
-    :class:`EvalConfig`), timing, overall and per-sequence metrics and tracking statistics (a sequence without a
-    frame to score has ``"status": "failed"`` and a ``reason``, and is named in the overall ``failed``), skipped
-    files."""
+    :class:`EvalConfig`; its ``track`` as :meth:`TrackConfig.to_dict`), timing, overall and per-sequence metrics
+    and tracking statistics (a sequence without a frame to score has ``"status": "failed"`` and a ``reason``, and
+    is named in the overall ``failed``), skipped files."""
     sequences = []
     for r in done:
         reason = failure_reason(r)
@@ -220,7 +220,8 @@ def build_report(
             torch.cat([r.sparse_flags for r in done]),
         ),
     }
-    settings = {k: v for k, v in asdict(config).items() if k not in ("inputs", "out")}
+    settings = {f.name: getattr(config, f.name) for f in fields(config) if f.name not in ("inputs", "out")}
+    settings["track"] = config.track.to_dict()  # every tracking setting, by section (TrackConfig.to_dict)
     settings["inputs"] = [str(p) for p in config.inputs]
     return {
         "format": REPORT_FORMAT,
