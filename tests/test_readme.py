@@ -36,6 +36,8 @@ CHECKS = {
     "hull": (r"^hull-aware, low-lag: mean keypoint error ([0-9.]+) mm", 4.0),
     "training": (r"(\d+) joints outside the limits", 1),  # docs/training.md: poses of a 4-hypothesis head
     "hull-restarts": (r"^with digit restarts: mean keypoint error ([0-9.]+) mm", 4.0),
+    # mm, the worst length or radius of a randomly scaled hand calibrated from the default one (6.19 mm before)
+    "calibration": (r"-> ([0-9.]+) mm off", 2.0),
 }
 
 

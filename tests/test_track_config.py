@@ -4,6 +4,7 @@ line's flags over a --config file, the tracker leaving the caller's configs alon
 import copy
 import dataclasses
 import json
+import warnings
 
 import pytest
 import torch
@@ -12,7 +13,7 @@ from torchhand.cli import build_parser, main
 from torchhand.cli.common import TRACK_DEFAULTS, CliError, track_config
 from torchhand.data import read_result, read_sequence, write_sequence
 from torchhand.data.pipeline import TrackInput, simulate_sequence, stack_inputs
-from torchhand.errors import FileFormatError, ObservationError, TorchhandError
+from torchhand.errors import FileFormatError, ObservationError, TorchhandError, TorchhandWarning
 from torchhand.estimate import ECMConfig, HealthConfig, HullConfig, InitConfig, TrackConfig, track
 from torchhand.estimate.track_config import TRACK_FORMAT, TrackConfigError
 from torchhand.eval.evaluation import EvalConfig, result_settings
@@ -185,7 +186,9 @@ def test_the_tracker_changes_no_config_it_is_given(model):
 
 
 def test_stack_inputs_gives_the_camera_centres_when_hull_aware(tmp_path, model32):
-    seq = simulate_sequence(model32, motions.wave(model32, 50)[:2], SimulationConfig(cameras=3, resolution=64))
+    with warnings.catch_warnings():  # the hand leaves one of the small images: not what is tested here
+        warnings.simplefilter("ignore", TorchhandWarning)
+        seq = simulate_sequence(model32, motions.wave(model32, 50)[:2], SimulationConfig(cameras=3, resolution=64))
     item = TrackInput("a.h5", seq, seq.points, seq.mask, carved=False)
     _, _, start = stack_inputs([item], "pose", "cpu", torch.float64, hull_aware=True)
     assert start["camera_centers"].shape == (1, 3, 3) and start["camera_centers"].dtype == torch.float64
@@ -249,7 +252,9 @@ def test_result_settings_change_with_every_tracking_setting():
 def tiny_sequence(tmp_path_factory, model32):
     d = tmp_path_factory.mktemp("seq")
     sim = SimulationConfig(voxels="cylinders", cameras=2, resolution=64, voxel_size=0.006)
-    write_sequence(d / "wave.h5", simulate_sequence(model32, motions.wave(model32, 50)[:3], sim))
+    with warnings.catch_warnings():  # the hand leaves one of the small images: not what is tested here
+        warnings.simplefilter("ignore", TorchhandWarning)
+        write_sequence(d / "wave.h5", simulate_sequence(model32, motions.wave(model32, 50)[:3], sim))
     return d / "wave.h5"
 
 
