@@ -243,3 +243,28 @@ def test_occupancy_cells_of_filled_solids_match_the_cylinders(scene):
     start, end, radius, _ = model.cylinders(poses[:3])
     d = cylinder_sdf(cells[:, :, None], start[:, None], end[:, None], radius).amin(-1)
     assert bool((d[occupied] < 1e-5).all()) and bool((d[valid & ~occupied] > 0).all())
+
+
+def test_track_and_calibrate_is_tracking_then_calibrate_shape(scene, model64):
+    """track_and_calibrate = track with the TrackConfig, then calibrate_shape from the tracked poses with the
+    tracking's ECM settings (CalibrationConfig.ecm None); a CalibrationConfig.ecm given is kept."""
+    from torchhand.estimate import ECMConfig, TrackConfig, track
+    from torchhand.estimate.calibrate import track_and_calibrate
+
+    poses, points, mask = (x[:4].double() if x.is_floating_point() else x[:4] for x in scene[1:])
+    model = model64
+    config = TrackConfig(ecm=ECMConfig(max_iters=8), velocity=False)
+    calibration = CalibrationConfig(frames=2, occupancy_iters=3)
+    shape, info = track_and_calibrate(
+        model, points[None], mask[None], poses[:1], config=config, calibration=calibration
+    )
+    tracked = track(model, points[None], mask[None], poses[:1], config=config)
+    manual = CalibrationConfig(frames=2, occupancy_iters=3, ecm=config.ecm)
+    ref, ref_info = calibrate_shape(model, points, mask, poses=tracked.pose[0], config=manual)
+    # calibrate_shape itself repeats only to rounding (L-BFGS's reductions): float64 here
+    assert torch.equal(info.frames, ref_info.frames)
+    torch.testing.assert_close(shape.to_vector(), ref.to_vector(), atol=1e-10, rtol=0)
+    torch.testing.assert_close(info.poses, ref_info.poses, atol=1e-8, rtol=0)
+    assert calibration.ecm is None  # the caller's config is not changed
+    with pytest.raises(ShapeError, match="points"):
+        track_and_calibrate(model, points, mask, poses[:1])  # one sequence: (1, T, N, 3)

@@ -92,7 +92,8 @@ class InitConfig:
         prior_weight: weight of the pose prior's energy in the score (0: the log-likelihood alone).
         seed: of the uniform cover.
         ecm: settings of the final fit; its ``coarse_to_fine`` stages run first (default: ``WIDE_BASIN``, when
-            the given config has none).
+            the given config has none). None: ``ECMConfig()``; in the tracker (``TrackConfig.init``), the tracking
+            ECM settings ``TrackConfig.ecm``.
     """
 
     modes: tuple[str, ...] | None = None
