@@ -3,7 +3,7 @@ import json
 import pytest
 import torch
 
-from tests.test_viz import assert_line_across, assert_png
+from tests.test_plots import assert_line_across, assert_png
 from torchhand.cli import main
 
 
