@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from torchhand.errors import DeviceError, DTypeError, ShapeError
-from torchhand.estimate.em import ECMConfig, ecm, estimate_voxel_size, expected_voxels
+from torchhand.estimate.em import ECMConfig, ecm
+from torchhand.estimate.likelihood import estimate_voxel_size, expected_voxels
 from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
 from torchhand.hand.model import HandModel

@@ -3,7 +3,8 @@ import torch
 
 import torchhand.estimate.em as ecm_module
 from torchhand.errors import ShapeError
-from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm, estimate_voxel_size
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ecm
+from torchhand.estimate.likelihood import estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_JOINTS, NUM_SEGMENTS, PALM_T
 from torchhand.observe import voxels

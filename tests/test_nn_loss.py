@@ -5,7 +5,7 @@ import torch
 from torch.autograd import gradcheck, gradgradcheck
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError
-from torchhand.estimate.em import initial_log_weights
+from torchhand.estimate.likelihood import initial_log_weights
 from torchhand.estimate.mixture import e_step, outlier_log_density
 from torchhand.hand.model import HandModel
 from torchhand.nn.loss import MixtureLoss, mixture_loglik, mixture_nll

@@ -8,7 +8,8 @@ import torch
 import torch.multiprocessing as mp
 
 from torchhand.errors import value_checks
-from torchhand.estimate.em import ECMConfig, ecm_step, initial_log_weights
+from torchhand.estimate.em import ECMConfig, ecm_step
+from torchhand.estimate.likelihood import initial_log_weights
 from torchhand.estimate.mixture import outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.nn.loss import mixture_nll

@@ -32,7 +32,8 @@ import torch
 from benchmarks.suite import Suite, SuiteConfig, check_positive
 from benchmarks.timing import TimingConfig, check_device, measure, print_table, print_targets, sync, timed_once
 from torchhand.errors import value_checks
-from torchhand.estimate.em import ECMConfig, ecm_step, initial_log_weights
+from torchhand.estimate.em import ECMConfig, ecm_step
+from torchhand.estimate.likelihood import initial_log_weights
 from torchhand.estimate.mixture import outlier_log_density, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS, PALM_R, PALM_T

@@ -20,7 +20,8 @@ from dataclasses import dataclass, field, replace
 import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError, check_mask, check_tensor
-from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm
+from torchhand.estimate.likelihood import estimate_voxel_size
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
 from torchhand.estimate.occupancy import nearest_cylinders, occupancy_cells, occupancy_cross_entropy, union_sdf
 from torchhand.estimate.track_config import TrackConfig

@@ -13,6 +13,14 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.errors import DTypeError, ShapeError, check_mask, check_same_device, check_tensor
+from torchhand.estimate.likelihood import (
+    background_log_density,
+    estimate_voxel_size,
+    expected_voxels,
+    initial_log_weights,
+    joint_prior_logpdf,
+    mixing_weight_floor,
+)
 from torchhand.estimate.mixture import (
     Statistics,
     e_step_kn,
@@ -25,7 +33,7 @@ from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights
 from torchhand.estimate.stages import ExactState, Frames, StageResult
 from torchhand.hand.model import HandModel
 from torchhand.hand.state import HandState, Jacobians, retract_pose
-from torchhand.layout import JOINTS, NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
+from torchhand.layout import NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS, PALM_T
 from torchhand.solver import ECM_DAMPING, DampingPolicy, lm_start, lm_step, lm_update
 
 __all__ = [
@@ -34,19 +42,12 @@ __all__ = [
     "ecm",
     "ecm_step",
     "weight_floor",
-    "initial_log_weights",
     "check_model_dtype",
-    "estimate_voxel_size",
-    "expected_voxels",
     "WIDE_BASIN",
 ]
 
 #: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
 WIDE_BASIN = (1e-4, 2.5e-5)
-
-#: the outlier component's mixing-weight floor (the segments' floor is ``ECMConfig.weight_floor`` of their share)
-OUTLIER_WEIGHT_FLOOR = 1e-3
-
 
 @dataclass
 class ECMConfig:
@@ -82,19 +83,19 @@ class ECMConfig:
         coarse_to_fine: extra variances (m^2) of stages run first, each to convergence, with the box outlier
             density: blurred segments widen the basin of convergence for far-off starts (``WIDE_BASIN``).
         voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
-            from the voxels' spacing, :func:`estimate_voxel_size`).
+            from the voxels' spacing, :func:`~torchhand.estimate.likelihood.estimate_voxel_size`).
         damping: the exact loop's Levenberg-Marquardt damping (:data:`torchhand.solver.ECM_DAMPING`).
-        sparse_fraction: a frame with voxels is ``sparse`` when it has fewer than this fraction of the voxels
-            the hand's volume predicts at the voxel size (:func:`expected_voxels`, the voxel size from
-            ``voxel_size`` or :func:`estimate_voxel_size`); 0 switches the flag off. Visual hulls hold more voxels
-            than the hand (about 1.7x in the demo), partial views fewer (0.5x with half of them dropped, 0.1x with
-            90%), and jitter makes the spacing estimate small, which raises the prediction up to 5x for a 2 mm
-            jitter on 3 mm voxels: the default 0.02 (about 180 voxels of 3 mm for the default hand) leaves all
-            of these fitted and flags a frame of a few dozen voxels. A sparse frame is not fitted: like an empty
-            one it keeps its starting pose (a few voxels do not determine 27 parameters, and a fit to them moves
-            the hand centimetres and claims convergence), reported ``converged=False``. The spacing of a few
-            scattered voxels overstates the voxel size: :func:`~torchhand.estimate.tracker.track` estimates it
-            once per sequence, and a caller of :func:`ecm` with such frames should give ``voxel_size``.
+        sparse_fraction: a frame with voxels is ``sparse`` when it has fewer than this fraction of the voxels the hand's
+            volume predicts at the voxel size (:func:`~torchhand.estimate.likelihood.expected_voxels`, the voxel size
+            from ``voxel_size`` or :func:`~torchhand.estimate.likelihood.estimate_voxel_size`); 0 switches the flag off.
+            Visual hulls hold more voxels than the hand (about 1.7x in the demo), partial views fewer (0.5x with half of
+            them dropped, 0.1x with 90%), and jitter makes the spacing estimate small, which raises the prediction up to
+            5x for a 2 mm jitter on 3 mm voxels: the default 0.02 (about 180 voxels of 3 mm for the default hand) leaves
+            all of these fitted and flags a frame of a few dozen voxels. A sparse frame is not fitted: like an empty one
+            it keeps its starting pose (a few voxels do not determine 27 parameters, and a fit to them moves the hand
+            centimetres and claims convergence), reported ``converged=False``. The spacing of a few scattered voxels
+            overstates the voxel size: :func:`~torchhand.estimate.tracker.track` estimates it once per sequence, and a
+            caller of :func:`ecm` with such frames should give ``voxel_size``.
     """
 
     method: str = "exact"
@@ -171,14 +172,6 @@ def check_model_dtype(model: HandModel, **tensors: torch.Tensor) -> None:
                 f"{name}: expected {model.dtype} like the model, got {x.dtype} "
                 f"(convert one side: model.to({x.dtype}) or {name}.to({model.dtype}))"
             )
-
-
-def initial_log_weights(model: HandModel, batch: int, outliers: bool, outlier_weight: float = 0.05) -> torch.Tensor:
-    """Mixing weights proportional to the segments' volumes (and the outlier weight), as logs ``(B, K)``."""
-    v = model.segment_volumes / model.segment_volumes.sum()
-    if outliers:
-        v = torch.cat([v * (1 - outlier_weight), v.new_tensor([outlier_weight])])
-    return v.log().expand(batch, -1).clone()
 
 
 def _precisions(model: HandModel, R: torch.Tensor, extra_variance: float):
@@ -258,7 +251,7 @@ def ecm(
     frames = Frames(voxel_features(pts), mask, pose.clone(), n_valid)
     loop = _loop_exact if config.method == "exact" else _loop_paper
     iters = torch.zeros(B, dtype=torch.long, device=points.device)
-    for stage, outlier_log in _stages(model, config, pts, mask, n_valid, voxel_size):
+    for stage, outlier_log in _stages(model, config, pts, mask, voxel_size):
         stage_frames = dataclasses.replace(frames, outlier_log=outlier_log)
         result = loop(model, stage_frames, stage, pose, log_weights, skip.clone())
         pose, log_weights = result.pose, result.log_weights
@@ -302,7 +295,6 @@ def _stages(
     config: ECMConfig,
     pts: torch.Tensor,
     mask: torch.Tensor,
-    n_valid: torch.Tensor,
     voxel_size: float | torch.Tensor,
 ) -> list[tuple[Stage, torch.Tensor | None]]:
     """The stages of a fit and their outlier log-densities ``(B,)``: each coarse-to-fine extra variance with the
@@ -312,14 +304,9 @@ def _stages(
     box = final = None
     if config.outliers:
         box = outlier_log_density(pts, mask)
-        final = box
-        if config.outlier_density == "occupied":
-            final = torch.maximum(box, -torch.log(n_valid.clamp(min=1).to(pts.dtype) * voxel_size**3))
-    floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
-    cap = None
-    if config.outliers:
-        floor[-1] = OUTLIER_WEIGHT_FLOOR
-        cap = config.outlier_cap if config.outlier_cap < 1 else None
+        final = background_log_density(pts, mask, config.outlier_density, voxel_size, box=box)
+    floor = weight_floor(model, config)
+    cap = config.outlier_cap if config.outliers and config.outlier_cap < 1 else None
     plan = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
     stages = []
     for olog, ev in plan:
@@ -328,45 +315,9 @@ def _stages(
     return stages
 
 
-def expected_voxels(model: HandModel, voxel_size: float | torch.Tensor) -> torch.Tensor:
-    """The number of voxels of edge ``voxel_size`` (a number or per frame ``(B,)``) that fill the hand's volume:
-    ``model.segment_volumes.sum() / voxel_size**3`` (a number or ``(B,)``)."""
-    return model.segment_volumes.sum() / torch.as_tensor(voxel_size, dtype=model.dtype, device=model.device) ** 3
-
-
-def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 24) -> torch.Tensor:
-    """Typical voxel spacing ``(B,)`` of ``points (B, N, 3)``, ``mask (B, N)``: the median nearest-neighbour
-    distance of a few voxels per frame (0.003 for an empty frame).
-
-    Each frame is first shifted by its centroid rounded to whole metres: ``cdist`` expands the distances as
-    ``|x|^2 + |y|^2 - 2 x.y``, which in float32 cancels badly far from the origin (at 100 m the estimate was 10x
-    too large). The shift is exact in floating point where it matters and zero within half a metre of the
-    origin, where the estimate is the one of the unshifted voxels (bit for bit, so results there are unchanged).
-    """
-    B, N, _ = points.shape
-    if N == 0:
-        return points.new_full((B,), 0.003)
-    mask = mask.bool()
-    n = mask.sum(1).clamp(min=1)[:, None]
-    offset = ((points * mask[..., None]).sum(1) / n).round()  # (B, 3)
-    points = points - offset[:, None]
-    idx = torch.linspace(0, N - 1, min(sample, N), device=points.device).long()
-    d = torch.cdist(points[:, idx], points)  # (B, s, N)
-    d.masked_fill_(~mask[:, None, :] | (d < 1e-9), float("inf"))  # padding and the voxel itself
-    nn = d.amin(-1)
-    nn.masked_fill_(~mask[:, idx] | ~torch.isfinite(nn), float("nan"))
-    v = nn.nanmedian(-1).values
-    return torch.where(torch.isfinite(v), v, torch.full_like(v, 0.003))
-
-
 def _counts(resp, resp_out):
     counts = resp.sum(-1)
     return counts if resp_out is None else torch.cat([counts, resp_out.sum(-1, keepdim=True)], -1)
-
-
-def _prior_logpdf(pose, prior_pose, weight):
-    """Log of the joint prior ``(B,)``; ``weight`` a number or per joint ``(B, 21)``."""
-    return -0.5 * (weight * (pose[:, JOINTS] - prior_pose[:, JOINTS]) ** 2).sum(-1)
 
 
 def _e_step(
@@ -436,7 +387,7 @@ def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: Exac
     lm = state.lm
     pose = lm.x
     e = _e_step(model, frames, stage, pose, state.log_weights, "segments")
-    objective = e.loglik + _prior_logpdf(pose, frames.prior_pose, e.prior_weights)
+    objective = e.loglik + joint_prior_logpdf(pose, frames.prior_pose, e.prior_weights)
     objective_fn = ExactObjective(model, e.stats, frames.prior_pose, e.prior_weights, config.extra_variance)
     r, J = objective_fn(pose, e.kinematics)
     gain = (objective - (-lm.cost)) / frames.n_valid.clamp(min=1)  # per voxel, over the accepted objective
@@ -504,12 +455,9 @@ def _paper_iteration(model: HandModel, frames: Frames, stage: Stage, result: Sta
 
 
 def weight_floor(model: HandModel, config: ECMConfig) -> torch.Tensor:
-    """The mixing weights' floor ``(K,)`` of :func:`ecm`'s stages: ``config.weight_floor`` of each segment's
-    volume share, and the outlier floor (K = 17 with ``config.outliers``)."""
-    floor = initial_log_weights(model, 1, config.outliers, config.outlier_weight)[0].exp() * config.weight_floor
-    if config.outliers:
-        floor = torch.cat([floor[:-1], floor.new_tensor([OUTLIER_WEIGHT_FLOOR])])
-    return floor
+    """The mixing weights' floor ``(K,)`` of :func:`ecm`'s stages and :func:`ecm_step`:
+    :func:`~torchhand.estimate.likelihood.mixing_weight_floor` with ``config``'s outliers and fractions."""
+    return mixing_weight_floor(model, config.outliers, config.outlier_weight, config.weight_floor)
 
 
 def ecm_step(
@@ -561,6 +509,7 @@ def ecm_step(
     fixed = ((pose <= model.lower + tol) & (g > 0)) | ((pose >= model.upper - tol) & (g < 0))
     free = (~fixed).to(H.dtype)
     Hd = Hd * free[:, :, None] * free[:, None, :] + torch.diag_embed(1 - free)
-    L = torch.linalg.cholesky_ex(Hd)[0]
+    L, failed = torch.linalg.cholesky_ex(Hd)
     step = -torch.cholesky_solve((g * free)[..., None], L).squeeze(-1)
+    step = torch.where((failed == 0)[:, None], step, torch.zeros_like(step))  # no step where the factor failed
     return model.clamp(retract_pose(pose, step)), new_lw, ll

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from torchhand.estimate.em import initial_log_weights
+from torchhand.estimate.likelihood import initial_log_weights
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
 from torchhand.estimate.mstep import segment_shape
 from torchhand.hand.model import HandModel

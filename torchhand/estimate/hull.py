@@ -29,7 +29,8 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm
+from torchhand.estimate.likelihood import estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.hand.rays import ray_cylinder_hit
 from torchhand.layout import NUM_PARAMS

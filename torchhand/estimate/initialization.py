@@ -51,9 +51,8 @@ from torchhand.estimate.em import (
     ECMInfo,
     check_model_dtype,
     ecm,
-    estimate_voxel_size,
-    initial_log_weights,
 )
+from torchhand.estimate.likelihood import estimate_voxel_size, initial_log_weights
 from torchhand.estimate.mixture import log_gaussians_kn, outlier_log_density, voxel_features
 from torchhand.estimate.mstep import segment_shape
 from torchhand.hand.model import HandModel

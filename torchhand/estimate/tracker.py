@@ -10,10 +10,11 @@ from tqdm.auto import tqdm
 
 from torchhand import so3
 from torchhand.errors import ShapeError, check_mask, check_same_device, check_tensor
-from torchhand.estimate.em import ECMConfig, check_model_dtype, ecm, estimate_voxel_size
+from torchhand.estimate.em import ECMConfig, check_model_dtype, ecm
 from torchhand.estimate.health import FrameHealth, HealthMonitor
 from torchhand.estimate.hull import camera_centers_for, fit_hull, predicted_phantoms
 from torchhand.estimate.initialization import initialize
+from torchhand.estimate.likelihood import estimate_voxel_size
 from torchhand.estimate.track_config import TrackConfig, TrackConfigError
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import DIGIT_JOINTS

@@ -32,10 +32,11 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.estimate.em import ECMConfig, ecm_step
-from torchhand.estimate.mixture import e_step_kn, outlier_log_density, sufficient_statistics_kn, voxel_features
+from torchhand.estimate.likelihood import background_log_density, joint_prior_logpdf
+from torchhand.estimate.mixture import e_step_kn, sufficient_statistics_kn, voxel_features
 from torchhand.estimate.mstep import ExactObjective, prior_weights
 from torchhand.hand.model import HandModel
-from torchhand.layout import JOINTS, PALM_T
+from torchhand.layout import PALM_T
 from torchhand.nn.loss import mixture_nll, segment_precisions
 
 __all__ = [
@@ -93,8 +94,7 @@ def negative_log_posterior(
         model, pose, points, mask, constants.log_weights, outliers=cfg.outliers,
         outlier_density=cfg.outlier_density, voxel_size=constants.voxel_size, extra_variance=cfg.extra_variance,
     )  # fmt: skip
-    q0 = model.clamp(init_pose)[:, JOINTS]
-    tie = 0.5 * (constants.joint_weights * (pose[:, JOINTS] - q0) ** 2).sum(-1)
+    tie = -joint_prior_logpdf(pose, model.clamp(init_pose), constants.joint_weights)
     out = nll + tie
     if prior is not None:
         out = out + prior_scale * prior.energy(pose)
@@ -118,20 +118,11 @@ def posterior_constants(
     shifted = torch.cat([pose[:, PALM_T] - centre, pose[:, 3:]], -1)
     st = model.state(shifted, "none", check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-    olog = _outlier_log_density(pts, mask, config, voxel_size) if config.outliers else None
+    olog = background_log_density(pts, mask, config.outlier_density, voxel_size) if config.outliers else None
     resp, _, _ = e_step_kn(voxel_features(pts), mask, st.means, P, logdet, log_weights, olog)
     counts = sufficient_statistics_kn(voxel_features(pts), resp).counts
     pw = prior_weights(model, counts, config.prior_weight, config.support_weight)
     return PosteriorConstants(log_weights.detach(), pw.detach(), voxel_size.detach(), config)
-
-
-def _outlier_log_density(pts, mask, config, voxel_size):
-    """The outlier component's log-density ``(B,)`` of the final stage (as :func:`~torchhand.estimate.em.ecm`)."""
-    box = outlier_log_density(pts, mask)
-    if config.outlier_density == "box":
-        return box
-    n = mask.sum(-1).clamp(min=1).to(pts.dtype)
-    return torch.maximum(box, -torch.log(n * voxel_size**3))
 
 
 def hessian(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -162,7 +153,7 @@ def gauss_newton_hessian(
     st = model.state(x, "segments", check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], cfg.extra_variance)
     feats = voxel_features(pts)
-    olog = _outlier_log_density(pts, mask, cfg, constants.voxel_size) if cfg.outliers else None
+    olog = background_log_density(pts, mask, cfg.outlier_density, constants.voxel_size) if cfg.outliers else None
     resp, _, _ = e_step_kn(feats, mask, st.means, P, logdet, constants.log_weights, olog)
     stats = sufficient_statistics_kn(feats, resp)
     _, J = ExactObjective(model, stats, x, constants.joint_weights, cfg.extra_variance)(x, st)
@@ -280,7 +271,7 @@ def unrolled_steps(
     centre = (points * mask[..., None]).sum(1) / mask.sum(1).clamp(min=1)[:, None]
     pts = (points - centre[:, None]) * mask[..., None]
     feats = voxel_features(pts)
-    olog = _outlier_log_density(pts, mask, config, voxel_size) if config.outliers else None
+    olog = background_log_density(pts, mask, config.outlier_density, voxel_size) if config.outliers else None
     prior_pose = model.clamp(init_pose)
     prior_pose = torch.cat([prior_pose[:, PALM_T] - centre, prior_pose[:, 3:]], -1)
     x = torch.cat([pose[:, PALM_T].detach() - centre, pose[:, 3:].detach()], -1)

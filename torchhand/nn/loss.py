@@ -21,15 +21,13 @@ import torch
 from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
-from torchhand.estimate.em import estimate_voxel_size, initial_log_weights
-from torchhand.estimate.mixture import log_gaussians_kn, outlier_log_density, voxel_features
+from torchhand.estimate.likelihood import OUTLIER_DENSITIES, background_log_density, initial_log_weights
+from torchhand.estimate.mixture import log_gaussians_kn, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS
 
-__all__ = ["mixture_nll", "mixture_loglik", "segment_precisions", "MixtureLoss", "OUTLIER_DENSITIES"]
+__all__ = ["mixture_nll", "mixture_loglik", "segment_precisions", "MixtureLoss"]
 
-#: the outlier component's densities: over the voxels' bounding box, or over the occupied volume
-OUTLIER_DENSITIES = ("box", "occupied")
 _REDUCTIONS = ("none", "mean", "sum")
 
 
@@ -50,17 +48,6 @@ def segment_precisions(
     logdet = 2 * torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
     P = rotations @ C_inv @ rotations.transpose(-1, -2)
     return P, logdet.expand(rotations.shape[0], -1)
-
-
-def _outlier_log(points, mask, outlier_density, voxel_size):
-    box = outlier_log_density(points, mask)
-    if outlier_density == "box":
-        return box
-    if voxel_size is None:  # a property of the data, not a function to differentiate
-        voxel_size = estimate_voxel_size(points.detach(), mask)
-    n = mask.sum(-1).clamp(min=1).to(points.dtype)
-    vs = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device)
-    return torch.maximum(box, -torch.log(n * vs**3))
 
 
 def _check(model, pose, points, mask, log_weights):
@@ -151,7 +138,7 @@ def mixture_loglik(
             log_weights = log_weights.reshape(B, K)
         logp = log_gaussians_kn(voxel_features(pts), means, P, logdet, log_weights[:, :NUM_SEGMENTS])  # (B, 16, N)
         if outliers:
-            out = log_weights[:, NUM_SEGMENTS] + _outlier_log(pts, m, outlier_density, voxel_size)  # (B,)
+            out = log_weights[:, NUM_SEGMENTS] + background_log_density(pts, m, outlier_density, voxel_size)  # (B,)
             logp = torch.cat([logp, out[:, None, None].expand(B, 1, N)], 1)
         ll = torch.logsumexp(logp, 1)
         ll = torch.where(m, ll, torch.zeros_like(ll))

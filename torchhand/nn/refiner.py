@@ -17,7 +17,8 @@ import torch
 from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
-from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm, estimate_voxel_size
+from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm
+from torchhand.estimate.likelihood import estimate_voxel_size
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS
 from torchhand.nn.implicit import (

@@ -1,0 +1,128 @@
+"""The model of the data, defined once: what the voxels' likelihood under the hand is made of.
+
+Every caller builds its objective from these pieces: the ECM loops and :func:`~torchhand.estimate.em.ecm_step`,
+:func:`torchhand.nn.mixture_nll` and the implicit gradients, health, initialisation and calibration.
+
+- The *segments*: 16 Gaussians, posed by the kinematics (:mod:`torchhand.estimate.mixture` has the E-step
+  kernels that evaluate them).
+- The *background* (the outlier component): :func:`background_log_density`, uniform over the voxels' bounding box
+  grown by 1 cm (``"box"``, the paper's), or at least the data's own density ``1 / (N v^3)`` (``"occupied"``,
+  with the voxel edge ``v`` from :func:`estimate_voxel_size` unless given).
+- The *mixing weights*: :func:`initial_log_weights` (proportional to the segments' volumes, the background at
+  its starting weight) and their floor, :func:`mixing_weight_floor` (a fraction of each segment's volume share,
+  :data:`OUTLIER_WEIGHT_FLOOR` for the background).
+- The *joint prior*: :func:`joint_prior_logpdf`, a quadratic pull of the joint angles towards the frame's start.
+- The voxel size the occupied density and the sparse flag need: :func:`estimate_voxel_size`,
+  :func:`expected_voxels`.
+
+Shapes: ``B`` frames, ``N`` voxels, ``K`` components (16 segments, 17 with the background).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchhand.estimate.mixture import outlier_log_density
+from torchhand.hand.model import HandModel
+from torchhand.layout import JOINTS
+
+__all__ = [
+    "OUTLIER_DENSITIES",
+    "OUTLIER_WEIGHT_FLOOR",
+    "background_log_density",
+    "initial_log_weights",
+    "mixing_weight_floor",
+    "joint_prior_logpdf",
+    "estimate_voxel_size",
+    "expected_voxels",
+]
+
+#: the background's densities: uniform over the voxels' bounding box, or at least the occupied volume's
+OUTLIER_DENSITIES = ("box", "occupied")
+
+#: the background's mixing-weight floor (the segments' floor is a fraction of their volume share)
+OUTLIER_WEIGHT_FLOOR = 1e-3
+
+
+def background_log_density(
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    density: str = "box",
+    voxel_size: float | torch.Tensor | None = None,
+    box: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Log of the background (outlier) density ``(B,)`` of ``points (B, N, 3)``, ``mask (B, N)``.
+
+    ``density="box"``: uniform over each frame's voxel bounding box grown by 1 cm
+    (:func:`~torchhand.estimate.mixture.outlier_log_density`; ``box`` is that value when the caller has it).
+    ``"occupied"``: the larger of the box density and the data's own density ``1 / (N v^3)`` for the frame's
+    ``N`` valid voxels and the voxel edge ``v`` (a number or ``(B,)``; None: :func:`estimate_voxel_size` of the
+    detached points, a property of the data rather than a function to differentiate). Differentiable in
+    ``points`` through the box.
+    """
+    if density not in OUTLIER_DENSITIES:
+        raise ValueError(f"outlier density: expected one of {OUTLIER_DENSITIES}, got {density!r}")
+    if box is None:
+        box = outlier_log_density(points, mask)
+    if density == "box":
+        return box
+    if voxel_size is None:
+        voxel_size = estimate_voxel_size(points.detach(), mask)
+    n = mask.sum(-1).clamp(min=1).to(points.dtype)
+    return torch.maximum(box, -torch.log(n * voxel_size**3))
+
+
+def initial_log_weights(model: HandModel, batch: int, outliers: bool, outlier_weight: float = 0.05) -> torch.Tensor:
+    """Mixing weights proportional to the segments' volumes (and the outlier weight), as logs ``(B, K)``."""
+    v = model.segment_volumes / model.segment_volumes.sum()
+    if outliers:
+        v = torch.cat([v * (1 - outlier_weight), v.new_tensor([outlier_weight])])
+    return v.log().expand(batch, -1).clone()
+
+
+def mixing_weight_floor(model: HandModel, outliers: bool, outlier_weight: float, fraction: float) -> torch.Tensor:
+    """The mixing weights' floor ``(K,)``: ``fraction`` of each segment's volume share (of
+    :func:`initial_log_weights`), and :data:`OUTLIER_WEIGHT_FLOOR` for the background (K = 17 with ``outliers``)."""
+    floor = initial_log_weights(model, 1, outliers, outlier_weight)[0].exp() * fraction
+    if outliers:
+        floor = torch.cat([floor[:-1], floor.new_tensor([OUTLIER_WEIGHT_FLOOR])])
+    return floor
+
+
+def joint_prior_logpdf(pose: torch.Tensor, prior_pose: torch.Tensor, weight) -> torch.Tensor:
+    """Log of the joint prior ``(B,)`` (up to its constant): ``-1/2 sum_j w_j (q_j - q0_j)^2`` over the 21 joint
+    angles of ``pose (B, 27)`` and ``prior_pose (B, 27)``; ``weight`` a number or per joint ``(B, 21)``. The
+    exact M-step minimises the same term as the residuals ``sqrt(w_j) (q_j - q0_j)``
+    (:class:`~torchhand.estimate.mstep.ExactObjective`)."""
+    return -0.5 * (weight * (pose[:, JOINTS] - prior_pose[:, JOINTS]) ** 2).sum(-1)
+
+
+def expected_voxels(model: HandModel, voxel_size: float | torch.Tensor) -> torch.Tensor:
+    """The number of voxels of edge ``voxel_size`` (a number or per frame ``(B,)``) that fill the hand's volume:
+    ``model.segment_volumes.sum() / voxel_size**3`` (a number or ``(B,)``)."""
+    return model.segment_volumes.sum() / torch.as_tensor(voxel_size, dtype=model.dtype, device=model.device) ** 3
+
+
+def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 24) -> torch.Tensor:
+    """Typical voxel spacing ``(B,)`` of ``points (B, N, 3)``, ``mask (B, N)``: the median nearest-neighbour
+    distance of a few voxels per frame (0.003 for an empty frame).
+
+    Each frame is first shifted by its centroid rounded to whole metres: ``cdist`` expands the distances as
+    ``|x|^2 + |y|^2 - 2 x.y``, which in float32 cancels badly far from the origin (at 100 m the estimate was 10x
+    too large). The shift is exact in floating point where it matters and zero within half a metre of the
+    origin, where the estimate is the one of the unshifted voxels (bit for bit, so results there are unchanged).
+    """
+    B, N, _ = points.shape
+    if N == 0:
+        return points.new_full((B,), 0.003)
+    mask = mask.bool()
+    n = mask.sum(1).clamp(min=1)[:, None]
+    offset = ((points * mask[..., None]).sum(1) / n).round()  # (B, 3)
+    points = points - offset[:, None]
+    idx = torch.linspace(0, N - 1, min(sample, N), device=points.device).long()
+    d = torch.cdist(points[:, idx], points)  # (B, s, N)
+    d.masked_fill_(~mask[:, None, :] | (d < 1e-9), float("inf"))  # padding and the voxel itself
+    nn = d.amin(-1)
+    nn.masked_fill_(~mask[:, idx] | ~torch.isfinite(nn), float("nan"))
+    v = nn.nanmedian(-1).values
+    return torch.where(torch.isfinite(v), v, torch.full_like(v, 0.003))
