@@ -49,6 +49,7 @@ __all__ = [
 #: coarse-to-fine extra variances for a single fit from a rough start: (10 mm)^2 then (5 mm)^2
 WIDE_BASIN = (1e-4, 2.5e-5)
 
+
 @dataclass
 class ECMConfig:
     """Settings of :func:`ecm`.
