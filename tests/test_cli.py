@@ -379,3 +379,11 @@ def test_nonsense_eval_lists_each_skipped_file_with_its_reason(small_files, tmp_
     assert main([*argv, "--voxel-size", "0.006"]) == 0
     out = capsys.readouterr().out
     assert ", 1 skipped" in out and f"skipped {bad}: FileFormatError: cannot be read as an HDF5 file" in out
+
+
+def test_simulate_offers_the_librarys_motions():
+    """``--motion``'s choices are written out (``--help`` imports no model code); they are the library's."""
+    from torchhand.cli.simulate import MOTION_CHOICES
+    from torchhand.hand.motions import MOTIONS
+
+    assert tuple(MOTION_CHOICES) == MOTIONS

@@ -1,8 +1,7 @@
-"""Tests of torchhand.eval.distributed without a process group (the two-process run is in test_evaluate, slow)."""
+"""Tests of torchhand.runtime's torchrun helpers without a process group (the two-process run is in test_evaluate,
+slow)."""
 
-from torchhand.runtime import Place, all_gather, place_from_env, shard
-from torchhand.runtime import setup_distributed as setup
-from torchhand.runtime import teardown_distributed as teardown
+from torchhand.runtime import Place, all_gather, place_from_env, setup_distributed, shard, teardown_distributed
 
 
 def test_place_from_the_environment(monkeypatch):
@@ -25,7 +24,7 @@ def test_shards_cover_every_item_once_in_round_robin():
 
 def test_one_process_is_a_no_op(monkeypatch):
     monkeypatch.delenv("WORLD_SIZE", raising=False)
-    place, device = setup("cpu")
+    place, device = setup_distributed("cpu")
     assert place.world_size == 1 and device == "cpu" and not place.initialized_here
     assert all_gather(place, {"x": 1}) == [{"x": 1}]
-    teardown(place)  # nothing to leave
+    teardown_distributed(place)  # nothing to leave

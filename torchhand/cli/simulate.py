@@ -53,10 +53,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _simulation_config(args: argparse.Namespace):
+    from torchhand.hand.motions import MIN_FRAMES
     from torchhand.observe.simulate import SimulationConfig
 
     if not args.poses:
-        least = 5 if args.motion == "wave" else 1
+        least = MIN_FRAMES.get(args.motion, 1)
         if args.frames < least:
             raise CliError(f"--frames: the {args.motion} motion needs at least {least} frame(s), got {args.frames}")
     try:

@@ -89,7 +89,7 @@ class CalibrationConfig:
         occupancy_outliers: the fraction ``eps`` of cells whose label may be wrong (clutter voxels, holes): the
             predicted occupancy is ``eps + (1 - 2 eps) sigmoid(-d / softness)`` (:func:`occupancy_cross_entropy`).
         voxel_size: the grid's spacing for the occupancy stage (metres); ``None``: ``ecm.voxel_size`` when it is a
-            number, else estimated from the voxels (:func:`~torchhand.estimate.em.estimate_voxel_size`, the
+            number, else estimated from the voxels (:func:`~torchhand.estimate.likelihood.estimate_voxel_size`, the
             median over the K frames).
     """
 

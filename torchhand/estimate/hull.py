@@ -164,7 +164,8 @@ def predicted_phantoms(
     hull: HullConfig,
 ) -> torch.Tensor:
     """:func:`hull_phantoms` with the margins and chunk of ``hull``; its ``solid_margin=None`` is the voxel edge
-    (``config.voxel_size``, else the voxels' own spacing, :func:`~torchhand.estimate.em.estimate_voxel_size`)."""
+    (``config.voxel_size``, else the voxels' own spacing,
+    :func:`~torchhand.estimate.likelihood.estimate_voxel_size`)."""
     margin = hull.solid_margin
     if margin is None:
         margin = config.voxel_size if config.voxel_size is not None else estimate_voxel_size(points, mask)

@@ -16,7 +16,7 @@ import torch
 
 from torchhand.solver import LMState
 
-__all__ = ["Frames", "StageResult", "ExactState", "select_rows"]
+__all__ = ["Frames", "StageResult", "ExactState"]
 
 
 @dataclass
@@ -39,7 +39,7 @@ class Frames:
 
     def select(self, keep: torch.Tensor) -> Frames:
         """The frames ``keep`` (indices or a bool mask over the batch)."""
-        return Frames(**{f.name: select_rows(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
+        return Frames(**{f.name: _select_rows(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
 
 
 @dataclass
@@ -75,6 +75,6 @@ class ExactState:
         return ExactState(self.lm.select(keep), self.log_weights[keep], self.loglik[keep])
 
 
-def select_rows(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
+def _select_rows(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
     """``t[keep]`` (rows of the batch: indices or a bool mask), None for None."""
     return None if t is None else t[keep]

@@ -142,7 +142,7 @@ def sequence_offset(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 def sequence_voxel_size(points: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Each sequence's voxel size ``(S,)`` from ``points (S, T, N, 3)``, ``mask (S, T, N)``: the
-    :func:`~torchhand.estimate.em.estimate_voxel_size` of its first frame with voxels (0.003 for a sequence
+    :func:`~torchhand.estimate.likelihood.estimate_voxel_size` of its first frame with voxels (0.003 for a sequence
     without any)."""
     S, T, N, _ = points.shape
     if T == 0 or N == 0:

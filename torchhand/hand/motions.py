@@ -43,6 +43,7 @@ __all__ = [
     "fist_closing",
     "from_array",
     "MOTIONS",
+    "MIN_FRAMES",
     "motion",
 ]
 
@@ -390,6 +391,8 @@ def from_array(model, poses) -> torch.Tensor:
 #: the motions by name, as ``torchhand simulate --motion`` offers them: the wave, a random motion, the fast
 #: fist, and each of :data:`NAMED_POSES` held still
 MOTIONS = ("wave", "random", "fist-closing", *NAMED_POSES)
+#: the fewest frames a motion of :data:`MOTIONS` takes (1 where not listed)
+MIN_FRAMES = {"wave": 5}
 
 
 def motion(model, name: str, frames: int, seed: int = 0) -> torch.Tensor:
@@ -401,7 +404,7 @@ def motion(model, name: str, frames: int, seed: int = 0) -> torch.Tensor:
     """
     if name not in MOTIONS:
         raise TorchhandError(f"motion: expected one of {', '.join(MOTIONS)}, got {name!r}")
-    least = 5 if name == "wave" else 1
+    least = MIN_FRAMES.get(name, 1)
     if isinstance(frames, int) and not isinstance(frames, bool) and frames < least:
         raise TorchhandError(f"frames: the {name} motion needs at least {least} frame(s), got {frames}")
     if name == "wave":
