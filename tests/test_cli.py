@@ -89,9 +89,35 @@ def test_track_hull_aware_and_low_lag(tmp_path, capsys):
     assert stored["ecm"]["stop"] == "step" and stored["hull_aware"] and stored["recover"]
     err = mean_keypoint_error(r["keypoints"], read_sequence(seq).keypoints) * 1e3
     assert bool(torch.isfinite(err).all()) and float(err.mean()) < 10.0
+    assert (r["quality"] > 0.4).all() and not r["lost"].any()  # the hull-aware fit's quality, stored
     capsys.readouterr()
     assert main(["track", str(seq), "--out", str(tmp_path / "r2.h5"), "--hull-aware", "--no-outliers"]) == 1
     assert "--hull-aware" in capsys.readouterr().err
+
+
+def test_track_says_how_many_frames_are_lost(tmp_path, capsys):
+    """A frame whose voxels lie 1 m from the hand: ``track --no-recover`` says it is lost, and the result file
+    holds its low quality and the flag."""
+    import dataclasses
+
+    from torchhand import HandModel
+    from torchhand.data import read_result, write_sequence
+    from torchhand.data.pipeline import simulate_sequence
+    from torchhand.hand import motions
+    from torchhand.observe.simulate import SimulationConfig
+
+    torch.set_num_threads(1)
+    model = HandModel()
+    seq = simulate_sequence(model, motions.wave(model, 50)[:4], SimulationConfig(voxel_size=0.006))
+    points = seq.points.clone()
+    points[2] += torch.tensor([1.0, 0.0, 0.0])
+    write_sequence(tmp_path / "s.h5", dataclasses.replace(seq, points=points))
+    assert main(["track", str(tmp_path / "s.h5"), "--out", str(tmp_path / "r.h5"), "--no-recover"]) == 0
+    out = capsys.readouterr().out
+    assert "1 of 4 frames lost: the fit is not where the voxels are (quality below 0.4)" in out
+    r = read_result(tmp_path / "r.h5")
+    assert r["lost"].tolist() == [False, False, True, False] and r["quality"][2] < 0.05
+    assert (r["quality"][[0, 1, 3]] > 0.6).all()
 
 
 def test_simulate_and_track_errors(tmp_path, capsys):

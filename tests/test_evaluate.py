@@ -89,6 +89,8 @@ def test_report_fields_and_accuracy(single, data):
         assert m["mean_mm"] < 5.0 and m["worst_frame_mm"] < 10.0 and m["auc"] > 0.8 and m["failure_rate"] == 0.0
         assert m["joint_angles"]["mean_deg"] < 5.0 and len(m["joint_angles"]["per_joint_deg"]) == 21
         assert len(m["per_keypoint_mm"]) == 21 and len(m["curve"]["fractions"]) == 51
+        t = s["tracking"]  # every fit found the hand: none lost, and the qualities well above the lost level
+        assert t["lost_frames"] == 0 and t["lost_share"] == 0.0 and t["mean_quality"] > 0.6
     # overall = frames pooled: the mean is the frame-weighted mean of the sequences' means
     pooled = sum(s["metrics"]["mean_mm"] * s["frames"] for s in r["sequences"]) / 11
     assert r["overall"]["metrics"]["mean_mm"] == pytest.approx(pooled)
@@ -105,6 +107,8 @@ def test_csv_and_plots(single):
     for row, s in zip(rows, r["sequences"]):
         assert float(row["mean_mm"]) == pytest.approx(s["metrics"]["mean_mm"], rel=1e-5)
         assert int(row["frames"]) == s["frames"]
+        assert float(row["lost_share"]) == s["tracking"]["lost_share"] and row["lost_frames"] == "0"
+        assert float(row["mean_quality"]) == pytest.approx(s["tracking"]["mean_quality"], rel=1e-5)
     pngs = [r["plots"]["overall_curve"]] + [p for s in r["plots"]["sequences"].values() for p in s.values()]
     assert len(pngs) == 5
     for p in pngs:

@@ -92,6 +92,26 @@ def test_prior_option_polishes_with_the_pose_prior(model32):
     assert _kp_err(model32, with_prior.pose, truth).max() < 3e-3  # measured 1.6 and 2.2 mm (the prior pulls)
 
 
+def test_lost_says_the_fit_is_not_where_the_voxels_are(model32, frames):
+    """Started 1 m from the voxels the refiner leaves the hand where it was and may well report ``converged``;
+    ``lost`` (quality near 0) says the fit is wrong, where from the truth it is not (quality high). The same from
+    a polished pose (quality judged where the Newton steps end) and batched with leading dims."""
+    truth, points, mask = frames
+    far = truth.clone()
+    far[:, :3] += 1.0
+    start = torch.stack([truth, far], 1)  # (2, 2, 27): per frame, the truth then 1 m away
+    pts, m = points[:, None].expand(-1, 2, -1, -1), mask[:, None].expand(-1, 2, -1)
+    for polish in (0, 2):
+        r = HandRefiner(model32, polish_iters=polish)(pts, m, init_pose=start)
+        assert r.quality.shape == r.lost.shape == (2, 2) and r.lost.dtype == torch.bool
+        assert r.lost.tolist() == [[False, True], [False, True]], polish
+        assert (r.quality[:, 0] > 0.6).all() and (r.quality[:, 1] < 0.05).all(), r.quality
+        if polish == 0:
+            torch.testing.assert_close(r.quality.reshape(-1), r.info.quality)
+        else:  # a few Newton steps from the converged fit: about the ECM fit's quality
+            assert (r.quality[:, 0] - r.info.quality.reshape(2, 2)[:, 0]).abs().max() < 0.05
+
+
 def test_module_moves_and_holds_the_model(frames):
     refiner = HandRefiner().to(torch.float64)
     assert refiner.model.dtype == torch.float64
@@ -108,6 +128,7 @@ def test_empty_frame_keeps_its_start(model32, frames):
     start = _near(model32, truth)
     r = HandRefiner(model32, backward="implicit", config=refiner_config(coarse_to_fine=()))(points, m, init_pose=start)
     assert not r.converged[1] and r.info.empty[1] and r.loglik[1] == 0
+    assert r.quality[1] == 0 and not r.lost[1] and not r.lost[0]  # not fitted: no quality, and not lost
     torch.testing.assert_close(r.pose[1], start[1])
     assert r.converged[0]
 

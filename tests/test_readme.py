@@ -26,8 +26,8 @@ EXAMPLES = _examples()
 # what each example prints, and the bound its number must stay below: a new example needs an entry here
 CHECKS = {
     "api": (r"^mean keypoint error ([0-9.]+) mm", 2.0),  # mm, 8 frames of the wave at 4 mm voxels
-    # the refiner from rough starts: all 8 frames converge, mean keypoint error in mm
-    "api-refiner": (r"refiner: 8 of 8 converged, mean keypoint error ([0-9.]+) mm", 2.0),
+    # the refiner from rough starts: all 8 frames converge, none lost, mean keypoint error in mm
+    "api-refiner": (r"refiner: 8 of 8 converged, 0 lost, mean keypoint error ([0-9.]+) mm", 2.0),
     "files": (r"carved: mean keypoint error ([0-9.]+) mm", 10.0),  # mm, a 4-camera hull of 96 px images
     "model": (r"tensor\(([0-9.e+-]+)\)", 1e-4),  # m, keypoints of the fitted poses
     "init": (r"worst frame ([0-9.]+) mm", 10.0),  # mm, 2 prior poses of any orientation, 5 mm voxels

@@ -40,7 +40,40 @@ def test_names_and_tracking_stats():
     assert sequence_name(7, "/x/my seq (1).h5") == "007_my_seq_1_"
     assert sequence_name(12, "/x/a.b.h5") == "012_a.b"
     stats = tracking_stats(torch.tensor([2, 4]), torch.tensor([True, False]), torch.tensor([False, True]))
-    assert stats == {"mean_iterations": 3.0, "converged_fraction": 0.5, "empty_frames": 1, "sparse_frames": 0}
+    assert stats == {"mean_iterations": 3.0, "converged_fraction": 0.5, "empty_frames": 1, "sparse_frames": 0,
+                     "lost_frames": 0, "lost_share": None, "mean_quality": None}  # fmt: skip
+
+
+def test_report_has_each_sequences_lost_share_and_mean_quality(tmp_path):
+    records = [record(0, 4, 0.001), record(1, 5, 0.002), record(2, 3, 0.001)]
+    # sequence 0: one of its 3 fitted frames lost (frame 3 has no voxels: not counted, whatever its flags)
+    records[0].empty = torch.tensor([False, False, False, True])
+    records[0].quality = torch.tensor([0.8, 0.1, 0.9, 0.0])
+    records[0].lost = torch.tensor([False, True, False, False])
+    # sequence 1: none lost, one frame sparse; sequence 2: quality not recorded (a result file without it)
+    records[1].sparse = torch.tensor([False, False, True, False, False])
+    records[1].quality = torch.tensor([0.7, 0.7, 0.0, 0.7, 0.7])
+    records[1].lost = torch.zeros(5, dtype=torch.bool)
+    records[2].quality, records[2].lost = torch.full((3,), -1.0), torch.zeros(3, dtype=torch.bool)
+    rep = build_report(EvalConfig(inputs=["x"], out=str(tmp_path)), records, [], 1, {}, {})
+    t = [s["tracking"] for s in rep["sequences"]]
+    assert (t[0]["lost_frames"], t[0]["lost_share"]) == (1, pytest.approx(1 / 3))
+    assert t[0]["mean_quality"] == pytest.approx(0.6)
+    assert (t[1]["lost_frames"], t[1]["lost_share"], t[1]["mean_quality"]) == (0, 0.0, pytest.approx(0.7))
+    assert (t[2]["lost_frames"], t[2]["lost_share"], t[2]["mean_quality"]) == (0, None, None)
+    o = rep["overall"]["tracking"]
+    assert (o["lost_frames"], o["lost_share"]) == (1, pytest.approx(1 / 7))
+    assert o["mean_quality"] == pytest.approx((1.8 + 2.8) / 7)
+    write_report(tmp_path, rep, records, plots=False)
+    saved = json.loads((tmp_path / "report.json").read_text())
+    assert saved["sequences"][0]["tracking"]["lost_share"] == pytest.approx(1 / 3)
+    rows = list(csv.DictReader((tmp_path / "per_sequence.csv").open()))
+    assert [r["lost_frames"] for r in rows] == ["1", "0", "0"]
+    assert float(rows[0]["lost_share"]) == pytest.approx(1 / 3) and rows[2]["lost_share"] == ""
+    assert float(rows[1]["mean_quality"]) == pytest.approx(0.7) and rows[2]["mean_quality"] == ""
+    # records without quality at all (an older caller): nothing judged
+    plain = build_report(EvalConfig(inputs=["x"], out=str(tmp_path)), [record(0, 4, 0.001)], [], 1, {}, {})
+    assert plain["overall"]["tracking"]["lost_share"] is None
 
 
 def test_report_pools_frames_and_lists_skipped_files(tmp_path):

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tests.sequence_helpers import listing, one_sequence, write_valid
-from torchhand.data.result import read_result, write_result
+from torchhand.data.result import QUALITY_NOT_RECORDED, read_result, write_result
 from torchhand.errors import FileFormatError
 
 
@@ -36,7 +36,7 @@ def test_result_round_trip(tmp_path):
     with h5py.File(tmp_path / "r.h5") as f:
         assert f.attrs["format"] == "torchhand.result" and f["pose"].chunks == (1, 27)
         assert set(f) == {"pose", "keypoints", "loglik", "iterations", "converged", "empty", "sparse", "reinitialized",
-                          "health"}  # fmt: skip
+                          "health", "quality", "lost"}  # fmt: skip
 
 
 def test_result_of_a_real_track_call(tmp_path, model32):
@@ -49,6 +49,8 @@ def test_result_of_a_real_track_call(tmp_path, model32):
     write_result(tmp_path / "r.h5", res.sequence(1), {"method": "exact", "hand": "default"})
     back = read_result(tmp_path / "r.h5")
     assert torch.equal(back["pose"], res.pose[1].float()) and torch.equal(back["converged"], res.converged[1])
+    assert torch.equal(back["quality"], res.quality[1].float()) and torch.equal(back["lost"], res.lost[1])
+    assert (back["quality"] > 0.4).all() and not back["lost"].any()
     with pytest.raises(FileFormatError, match="S = 1"):
         write_result(tmp_path / "two.h5", res, {"method": "exact", "hand": "default"})
     assert listing(tmp_path) == ["r.h5"]
@@ -150,3 +152,39 @@ def test_result_files_store_health_and_reinitialized(tmp_path):
     back = read_result(tmp_path / "r.h5")
     assert torch.equal(back["health"], torch.ones(4)) and not back["reinitialized"].any()
     assert listing(tmp_path) == ["r.h5"]
+
+
+def test_result_files_store_quality_and_lost(tmp_path):
+    quality = torch.tensor([[0.8, 0.05, 0.0, 1.0]], dtype=torch.float64)
+    lost = torch.tensor([[False, True, False, False]])
+    write_result(tmp_path / "r.h5", one_sequence(4, quality=quality, lost=lost), {"method": "m", "hand": "h"})
+    back = read_result(tmp_path / "r.h5")
+    assert back["quality"].dtype == torch.float32 and torch.equal(back["quality"], quality[0].float())
+    assert back["lost"].dtype == torch.bool and torch.equal(back["lost"], lost[0])
+    with h5py.File(tmp_path / "r.h5") as f:
+        assert f["quality"].dtype == np.float32 and f["lost"].dtype == np.bool_ and f["quality"].chunks == (1,)
+    for bad, match in (
+        (torch.tensor([[0.5, float("nan"), 0.5, 0.5]]), "quality.*finite"),
+        (torch.tensor([[0.5, 1.5, -0.5, 0.5]]), r"quality: expected values in \[0, 1\].*\[1.5, -0.5\]"),
+        (torch.ones(1, 3), "quality.*T = 4"),
+        (torch.ones(1, 4, dtype=torch.bool), "quality.*floating"),
+    ):
+        with pytest.raises(FileFormatError, match=match):
+            write_result(tmp_path / "bad.h5", one_sequence(4, quality=bad), {"method": "m", "hand": "h"})
+    with pytest.raises(FileFormatError, match="lost.*bool"):
+        write_result(tmp_path / "bad.h5", one_sequence(4, lost=torch.ones(1, 4)), {"method": "m", "hand": "h"})
+    # a result without them: quality not recorded, nothing lost
+    write_result(tmp_path / "none.h5", one_sequence(4), {"method": "m", "hand": "h"})
+    back = read_result(tmp_path / "none.h5")
+    assert torch.equal(back["quality"], torch.full((4,), QUALITY_NOT_RECORDED)) and not back["lost"].any()
+    # a file written before they existed reads the same
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        del f["quality"], f["lost"]
+    back = read_result(tmp_path / "r.h5")
+    assert torch.equal(back["quality"], torch.full((4,), -1.0)) and not back["lost"].any()
+    # a damaged one is refused on reading
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        f.create_dataset("quality", data=np.full(4, 2.0, np.float32))
+    with pytest.raises(FileFormatError, match=r"/quality: expected values in \[0, 1\]"):
+        read_result(tmp_path / "r.h5")
+    assert listing(tmp_path) == ["none.h5", "r.h5"]

@@ -3,6 +3,7 @@ import torch
 
 from torchhand import so3
 from torchhand.estimate.em import ECMConfig, ecm
+from torchhand.estimate.health import HealthConfig
 from torchhand.estimate.initialization import InitConfig
 from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import predict_constant_velocity, sequence_voxel_size, track
@@ -197,3 +198,44 @@ def test_track_is_a_loop_of_ecm_fits_from_the_previous_pose(model):
         pose, lw, info = ecm(model, pts[t : t + 1], mask[t : t + 1], pose, lw, cfg)
         assert torch.equal(res.pose[0, t], pose[0]) and torch.equal(res.iterations[0, t], info.iterations[0])
     assert torch.equal(res.weights[0, -1], info.weights[0])
+
+
+def test_track_carries_fit_quality_and_recovers_frames_it_flags_lost(model):
+    """Frame 2's voxels moved 1 m away: its fit stays where the hand was, with a quality near 0 (lost) where the
+    other frames' are high. Recovery triggers on that flag alone (a health monitor that never judges a frame lost)
+    and the re-initialised frames carry the recovered fit's quality."""
+    gt, pts, mask = _wave_frames(model, 4)
+    pts = pts.clone()
+    pts[2] += pts.new_tensor([1.0, 0.0, 0.0])
+    res = track(model, pts[None], mask[None], init_pose=gt[:1])
+    assert res.quality.shape == res.lost.shape == (1, 4) and res.lost.dtype == torch.bool
+    assert res.lost[0].tolist() == [False, False, True, False]
+    assert res.quality[0, 2] < 0.05 and (res.quality[0, [0, 1, 3]] > 0.6).all()
+    assert not res.reinitialized.any()
+    blind = HealthConfig(max_deficit=1e9, max_outlier=1e9, max_unsupported=1e9)
+    config = TrackConfig(init=InitConfig(**_TINY), recover=True, health=blind)
+    rec = track(model, pts[None], mask[None], init_pose=gt[:1], config=config)
+    assert (rec.health >= 0).all()  # the health score judged nothing lost
+    # frame 2 re-initialised 1 m away, frame 3 back again: both found, neither lost any more
+    assert rec.reinitialized[0].tolist() == [False, False, True, True]
+    assert not rec.lost.any() and (rec.quality > 0.6).all()
+    moved = gt.clone()
+    moved[2, PALM_T] += moved.new_tensor([1.0, 0.0, 0.0])
+    err = (rec.keypoints[0] - model.keypoints(moved)).norm(dim=-1).mean(-1)
+    assert (err < 3e-3).all(), err
+    one = rec.sequence(0)
+    assert torch.equal(one.quality, rec.quality) and torch.equal(one.lost, rec.lost)
+
+
+def test_track_recovers_a_first_frame_started_off_the_voxels(model):
+    """The health score has no level at a sequence's first frame; the fit's quality judges it: a start 1 m off
+    the voxels is lost, and recovered with ``recover``."""
+    gt, pts, mask = _wave_frames(model, 2)
+    off = gt[:1].clone()
+    off[:, PALM_T] += off.new_tensor([1.0, 0.0, 0.0])
+    res = track(model, pts[None], mask[None], init_pose=off)
+    assert res.lost[0, 0] and res.health[0, 0] == 1
+    rec = track(model, pts[None], mask[None], init_pose=off, config=TrackConfig(init=InitConfig(**_TINY), recover=True))
+    assert rec.reinitialized[0, 0] and not rec.lost.any()
+    err = (rec.keypoints[0] - model.keypoints(gt)).norm(dim=-1).mean(-1)
+    assert (err < 3e-3).all(), err

@@ -125,7 +125,9 @@ def test_log_frame_and_log_result_read_back(tmp_path):
     points, mask, labels = simulate_voxels(model, truth, SimulationConfig(voxel_size=0.008))
     est = truth + 0.02 * torch.randn(truth.shape, generator=torch.Generator().manual_seed(1))
     means, covs = model.gaussians(est)
-    result = {"pose": est, "keypoints": model.keypoints(est), "loglik": torch.arange(4.0) - 10}
+    result = {"pose": est, "keypoints": model.keypoints(est), "loglik": torch.arange(4.0) - 10,
+              "quality": torch.tensor([0.9, 0.1, -1.0, 0.7]),
+              "lost": torch.tensor([False, True, False, False])}  # fmt: skip
     rec = rr.RecordingStream("torchhand-test")
     rec.save(tmp_path / "a.rrd")
     viz.log_segment_annotations(rec)
@@ -138,7 +140,8 @@ def test_log_frame_and_log_result_read_back(tmp_path):
 
     store, table = _table(tmp_path / "a.rrd")
     expected = {"/world/input/voxels", "/world/truth/skeleton", "/world/fit/voxels", "/world/fit/gaussians",
-                "/world/fit/skeleton", "/metrics/keypoint_error_mm/fit", "/metrics/loglik/fit"}  # fmt: skip
+                "/world/fit/skeleton", "/metrics/keypoint_error_mm/fit", "/metrics/loglik/fit", "/metrics/quality/fit",
+                "/metrics/lost/fit"}  # fmt: skip
     assert expected <= _entities(store)
     assert table.column("frame").to_pylist() == [0, 1, 2, 3, 7]
     col = {name: table.column(name).to_pylist() for name in table.column_names if name != "log_time"}
@@ -156,9 +159,13 @@ def test_log_frame_and_log_result_read_back(tmp_path):
         err = (kp[t] - tk[t]).norm(dim=-1).mean().item() * 1e3
         assert col["/metrics/keypoint_error_mm/fit:Scalars:scalars"][t] == [pytest.approx(err, rel=1e-6)]
         assert col["/metrics/loglik/fit:Scalars:scalars"][t] == [pytest.approx(t - 10.0)]
+        assert col["/metrics/lost/fit:Scalars:scalars"][t] == [1.0 if t == 1 else 0.0]  # the lost frame marked
         # responsibility colours: one per valid voxel, and the Gaussians carry one segment id each
         assert len(col["/world/fit/voxels:Points3D:colors"][t]) == int(mask[t].sum())
         assert col["/world/fit/gaussians:Ellipsoids3D:class_ids"][t] == list(range(NUM_SEGMENTS))
+    # the quality of every frame but the one not recorded (-1)
+    quality = col["/metrics/quality/fit:Scalars:scalars"]
+    assert quality[:4] == [[pytest.approx(0.9)], [pytest.approx(0.1)], None, [pytest.approx(0.7)]]
     half = np.asarray(col["/world/fit/gaussians:Ellipsoids3D:half_sizes"][0])
     np.testing.assert_allclose(half, ellipsoid_axes(covs[0].detach())[0], rtol=1e-5)
 
@@ -189,6 +196,10 @@ def test_view_command_writes_a_recording(wave, tmp_path, capsys):
         np.testing.assert_allclose(got, err.numpy(), rtol=1e-5)
         ll = [v[0] for v in table.column(f"/metrics/loglik/{name}:Scalars:scalars").to_pylist()]
         np.testing.assert_allclose(ll, res["loglik"][1:5].double().numpy(), rtol=1e-6)
+        q = [v[0] for v in table.column(f"/metrics/quality/{name}:Scalars:scalars").to_pylist()]
+        np.testing.assert_allclose(q, res["quality"][1:5].double().numpy(), rtol=1e-6)
+        lost = [v[0] for v in table.column(f"/metrics/lost/{name}:Scalars:scalars").to_pylist()]
+        assert lost == res["lost"][1:5].double().tolist()
     img = table.column("/world/cameras/cam1/image:Image:buffer").to_pylist()[0]
     np.testing.assert_array_equal(np.asarray(img[0], dtype=np.uint8), seq.silhouettes[1, 1].numpy().ravel() * 255)
     assert len(_reader()(out).blueprints()) == 1  # the side-by-side layout travels with the recording

@@ -3,8 +3,10 @@
 Per frame (on the ``frame`` timeline, at the sequence's own frame indices): the voxels, coloured by segment label
 when the file has labels (``world/input/voxels``) and otherwise, for each result, by the responsibilities of its
 estimated Gaussians (``world/NAME/voxels``); each result's segment Gaussians as ellipsoids, its skeleton, the
-true skeleton (``world/truth/skeleton``), the per-frame keypoint error and log-likelihood as time series
-(``metrics/keypoint_error_mm/NAME``, ``metrics/loglik/NAME``), and the cameras as frustums
+true skeleton (``world/truth/skeleton``), the per-frame keypoint error, log-likelihood and fit quality as time
+series (``metrics/keypoint_error_mm/NAME``, ``metrics/loglik/NAME``, ``metrics/quality/NAME``; result files without
+a recorded quality have none), the lost frames as a series that is 1 where the fit is lost and 0 elsewhere
+(``metrics/lost/NAME``), and the cameras as frustums
 (``world/cameras/camC``) with their silhouettes (``world/cameras/camC/image``). A blueprint puts the results'
 3D views side by side above the time series, the rig and the silhouettes.
 
@@ -117,7 +119,8 @@ def log_cameras(cameras, silhouettes=None, frames: Sequence[int] | None = None, 
 
 def make_blueprint(names: Sequence[str], num_cameras: int = 0):
     """The layout: one 3D view per result ``names`` side by side (each with the input voxels, the truth and that
-    result), under them the keypoint error and log-likelihood over time and the rig, then the silhouettes."""
+    result), under them the keypoint error, log-likelihood and fit quality (with the lost frames) over time and the
+    rig, then the silhouettes."""
     import rerun.blueprint as rrb
 
     shared = ["/world/input/**", "/world/truth/**"]
@@ -127,6 +130,9 @@ def make_blueprint(names: Sequence[str], num_cameras: int = 0):
     lower = [
         rrb.TimeSeriesView(origin="/metrics/keypoint_error_mm", name="keypoint error (mm)"),
         rrb.TimeSeriesView(origin="/metrics/loglik", name="log-likelihood"),
+        rrb.TimeSeriesView(
+            origin="/metrics", contents=["/metrics/quality/**", "/metrics/lost/**"], name="fit quality (lost: 1)"
+        ),
     ]
     if num_cameras:
         lower.append(rrb.Spatial3DView(origin="/world", contents=[*shared, "/world/cameras/**"], name="rig"))

@@ -109,6 +109,8 @@ def log_frame(
     keypoints=None,
     true_keypoints=None,
     loglik=None,
+    quality=None,
+    lost=None,
     name: str = "estimate",
     truth: bool = True,
     sigma: float = 2.0,
@@ -130,6 +132,9 @@ def log_frame(
     - ``true_keypoints (21, 3)`` -> ``world/truth/skeleton`` (when ``truth``), and with ``keypoints`` the mean
       keypoint error in mm -> ``metrics/keypoint_error_mm/{name}``.
     - ``loglik`` (a number) -> ``metrics/loglik/{name}``.
+    - ``quality`` (a number, the fit's quality in ``[0, 1]``; a negative one, not recorded, is not logged) ->
+      ``metrics/quality/{name}``; ``lost`` (bool) -> ``metrics/lost/{name}``, 1 for a frame whose fit is lost
+      and 0 otherwise (see :class:`~torchhand.estimate.TrackResult`).
 
     Raises:
         ViewUnavailable: rerun is not installed.
@@ -197,22 +202,33 @@ def log_frame(
         ll = float(as_numpy(loglik, "loglik"))
         if math.isfinite(ll):
             logs.append((f"metrics/loglik/{name}", rr.Scalars(ll)))
+    if quality is not None:
+        q = float(as_numpy(quality, "quality"))
+        if math.isfinite(q) and q >= 0:
+            logs.append((f"metrics/quality/{name}", rr.Scalars(q)))
+    if lost is not None:
+        logs.append((f"metrics/lost/{name}", rr.Scalars(float(bool(as_numpy(lost, "lost"))))))
     rr.set_time(timeline, sequence=int(frame), recording=recording)
     for entity, archetype in logs:
         rr.log(entity, archetype, recording=recording)
 
 
+#: what :func:`log_result` reads of a result, and the shape of each (one sequence)
+_RESULT_FIELDS = (("pose", f"T {NUM_PARAMS}"), ("keypoints", f"T {NUM_KEYPOINTS} 3"), ("loglik", "T"), ("empty", "T"),
+                  ("quality", "T"), ("lost", "T"))  # fmt: skip
+_OPTIONAL_FIELDS = ("empty", "quality", "lost")
+
+
 def _result_fields(result) -> dict[str, np.ndarray]:
-    """``pose (T, 27)``, ``keypoints (T, 21, 3)`` and ``loglik (T,)`` (and ``empty (T,)`` when present) of a
-    :class:`~torchhand.estimate.TrackResult` of one sequence (``S = 1``) or a :func:`~torchhand.data.read_result`
-    dict."""
+    """``pose (T, 27)``, ``keypoints (T, 21, 3)`` and ``loglik (T,)`` (and ``empty``, ``quality`` and ``lost``
+    ``(T,)`` when present) of a :class:`~torchhand.estimate.TrackResult` of one sequence (``S = 1``) or a
+    :func:`~torchhand.data.read_result` dict."""
     get = result.get if isinstance(result, Mapping) else (lambda k: getattr(result, k, None))
     out = {}
-    for k, spec in (("pose", f"T {NUM_PARAMS}"), ("keypoints", f"T {NUM_KEYPOINTS} 3"), ("loglik", "T"),
-                    ("empty", "T")):  # fmt: skip
+    for k, spec in _RESULT_FIELDS:
         v = get(k)
         if v is None:
-            if k == "empty":
+            if k in _OPTIONAL_FIELDS:
                 continue
             raise TorchhandError(f"result: expected a {k!r} field (a TrackResult or a read_result dict)")
         a = as_numpy(v, f"result.{k}")
@@ -224,8 +240,7 @@ def _result_fields(result) -> dict[str, np.ndarray]:
             a = a[0]
         out[k] = a
     sizes: dict[str, int] = {}
-    for k, spec in (("pose", f"T {NUM_PARAMS}"), ("keypoints", f"T {NUM_KEYPOINTS} 3"), ("loglik", "T"),
-                    ("empty", "T")):  # fmt: skip
+    for k, spec in _RESULT_FIELDS:
         if k in out:
             check_shape(out[k], spec, f"result.{k}", sizes=sizes)
     return out
@@ -250,7 +265,8 @@ def log_result(
 
     Args:
         result: a :class:`~torchhand.estimate.TrackResult` of one sequence (``S = 1``, e.g. ``track(...).sequence(0)``)
-            or a :func:`~torchhand.data.read_result` dict: ``pose (T, 27)``, ``keypoints (T, 21, 3)``, ``loglik (T,)``.
+            or a :func:`~torchhand.data.read_result` dict: ``pose (T, 27)``, ``keypoints (T, 21, 3)``, ``loglik (T,)``,
+            and when it has them ``quality (T,)`` and ``lost (T,)`` (logged as time series, see :func:`log_frame`).
         model: the :class:`~torchhand.hand.model.HandModel` it was tracked with: the Gaussians of the estimated poses.
         points: ``(T, N, 3)`` voxels with ``mask (T, N)`` (optional): coloured by ``labels (T, N)`` when given,
             else by the responsibilities of the estimated Gaussians (an E-step with equal mixing weights and no
@@ -308,6 +324,8 @@ def log_result(
             keypoints=f["keypoints"][t] if fit else None,
             true_keypoints=seq["true_keypoints"][t] if "true_keypoints" in seq else None,
             loglik=f["loglik"][t] if fit else None,
+            quality=f["quality"][t] if fit and "quality" in f else None,
+            lost=f["lost"][t] if fit and "lost" in f else None,
             name=name, truth=truth, sigma=sigma, recording=recording, timeline=timeline,
         )  # fmt: skip
     return len(frames)

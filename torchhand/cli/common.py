@@ -17,6 +17,7 @@ __all__ = [
     "track_config",
     "TRACK_DEFAULTS",
     "print_frame_flags",
+    "print_lost_frames",
 ]
 
 
@@ -127,3 +128,11 @@ def print_frame_flags(empty: int, sparse: int, frames: int) -> None:
         print(f"{empty} of {frames} frames had no voxels (left out of the keypoint error)")
     if sparse:
         print(f"{sparse} of {frames} frames had far fewer voxels than the hand predicts (sparse, not fitted)")
+
+
+def print_lost_frames(lost: int, frames: int) -> None:
+    """The line of ``track`` and ``eval`` about fits judged lost by their quality, when there are any."""
+    if lost:
+        from torchhand.estimate.likelihood import LOST_QUALITY
+
+        print(f"{lost} of {frames} frames lost: the fit is not where the voxels are (quality below {LOST_QUALITY})")

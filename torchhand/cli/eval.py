@@ -11,6 +11,7 @@ from torchhand.cli.common import (
     add_track_flags,
     check_voxel_size,
     print_frame_flags,
+    print_lost_frames,
     track_config,
 )
 
@@ -71,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
         msg += f", {len(report['skipped'])} skipped"
     print(msg)
     print_frame_flags(m["empty_frames"], m["sparse_frames"], m["frames"])
+    print_lost_frames(report["overall"]["tracking"]["lost_frames"], m["frames"])
     for s in report["sequences"]:
         if s["status"] == "failed":
             print(f"failed {s['path']}: {s['reason']}")

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from torchhand.cli.common import add_hand_choice, add_track_flags, check_voxel_size, print_frame_flags, track_config
+from torchhand.cli.common import (
+    add_hand_choice,
+    add_track_flags,
+    check_voxel_size,
+    print_frame_flags,
+    print_lost_frames,
+    track_config,
+)
 from torchhand.errors import check_device, check_output
 
 HELP = "track a sequence file with ECM -> RESULT.h5"
@@ -97,9 +104,11 @@ def run(args: argparse.Namespace) -> int:
         msg += ", frame 0 initialised automatically"
     print(msg)
     print_frame_flags(int(empty.sum()), int(res.sparse[0].sum()), T)
-    lost, reinit = int((res.health[0] < 0).sum()), int(res.reinitialized[0].sum())
+    unhealthy, reinit = int((res.health[0] < 0).sum()), int(res.reinitialized[0].sum())
     if reinit:
         print(f"{reinit} of {T} frames judged lost and re-initialised")
-    if lost:
-        print(f"{lost} of {T} frames below health 0 (judged lost{'' if config.recover else ', not re-initialised'})")
+    if unhealthy:
+        then = "" if config.recover else ", not re-initialised"
+        print(f"{unhealthy} of {T} frames below health 0 (judged lost{then})")
+    print_lost_frames(int(res.lost[0].sum()), T)
     return 0

@@ -4,11 +4,16 @@ Format: root attributes ``format = "torchhand.result"``, ``version = 1``, ``meth
 extra string or number attributes; datasets ``/pose (T, 27)``, ``/keypoints (T, 21, 3)``, ``/loglik (T,)``
 (float32), ``/iterations (T,)`` int32, ``/converged (T,)`` bool, ``/empty (T,)`` bool (the frame had no voxels: its
 pose is the previous frame's, not an estimate), ``/sparse (T,)`` bool (far fewer voxels than the hand predicts),
-``/health (T,)`` float32 (the tracker's health score, :mod:`torchhand.estimate.health`: below 0 the frame was judged
-lost; 1 for a frame not judged) and ``/reinitialized (T,)`` bool (the frame was re-initialised after being judged
-lost), chunked one frame per chunk and compressed like a sequence file. ``/empty``, ``/sparse``, ``/health`` and
-``/reinitialized`` are optional on reading: files written before they existed read as all False (health all 1).
-Checks, errors and atomic writes as for sequence files (:mod:`torchhand.data.sequence`).
+``/health (T,)`` float32 (the tracker's health score, :mod:`torchhand.estimate.health`, relative to the sequence:
+below 0 the frame was judged lost; 1 for a frame not judged), ``/reinitialized (T,)`` bool (the frame was
+re-initialised after being judged lost), ``/quality (T,)`` float32 (the fit's quality, absolute:
+:class:`~torchhand.estimate.em.ECMInfo`, in ``[0, 1]``, higher is better, 0 for a frame not fitted; or
+:data:`QUALITY_NOT_RECORDED` = -1 where it was not recorded) and ``/lost (T,)`` bool (the fit is not where the hand
+is: quality below :data:`~torchhand.estimate.likelihood.LOST_QUALITY`), chunked one frame per chunk and compressed
+like a sequence file. ``/empty``, ``/sparse``, ``/health``, ``/reinitialized``, ``/quality`` and ``/lost`` are
+optional on reading: files written before they existed read as all False (health all 1, quality all
+:data:`QUALITY_NOT_RECORDED`). Checks, errors and atomic writes as for sequence files
+(:mod:`torchhand.data.sequence`).
 """
 
 from __future__ import annotations
@@ -23,9 +28,12 @@ from torchhand.data import hdf5
 from torchhand.errors import FileFormatError, check_shape
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS
 
-__all__ = ["RESULT_FORMAT", "write_result", "read_result"]
+__all__ = ["RESULT_FORMAT", "QUALITY_NOT_RECORDED", "write_result", "read_result"]
 
 RESULT_FORMAT = "torchhand.result"
+
+#: ``/quality`` of a frame whose fit quality was not recorded (a file written before it existed, a result without it)
+QUALITY_NOT_RECORDED = -1.0
 
 _RESERVED = ("format", "version")
 _DATASETS = ("pose", "keypoints", "loglik", "iterations", "converged")
@@ -33,7 +41,9 @@ _FLAGS = (
     "empty",
     "sparse",
     "reinitialized",
+    "lost",
 )  # optional: all False when the result (writing) or file (reading) has none
+_SCORES = {"health": 1.0, "quality": QUALITY_NOT_RECORDED}  # optional float32: this value when absent
 
 
 class TrackedSequence(Protocol):
@@ -47,7 +57,9 @@ class TrackedSequence(Protocol):
     empty: torch.Tensor  # optional, like sparse and reinitialized: stored as all False when absent
     sparse: torch.Tensor
     reinitialized: torch.Tensor
+    lost: torch.Tensor
     health: torch.Tensor  # optional: stored as all 1 when absent
+    quality: torch.Tensor  # optional: stored as all QUALITY_NOT_RECORDED when absent
 
 
 def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[str, hdf5.Attr]) -> None:
@@ -57,9 +69,11 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         result: a :class:`~torchhand.estimate.TrackResult` of ONE sequence, ``S = 1`` (for example
             ``track(...).sequence(s)``), on any device: ``pose (1, T, 27)``, ``keypoints (1, T, 21, 3)``,
             ``loglik (1, T)`` (no NaN; -inf is allowed for a failed frame), ``iterations (1, T)`` integer counts
-            (stored as int32), ``converged (1, T)`` bool, and when it has them ``empty (1, T)`` and ``sparse (1, T)``
-            bool, ``reinitialized (1, T)`` bool (all three stored as all False when absent) and ``health (1, T)``
-            (finite; stored as float32, all 1 when absent). Its other fields are not stored.
+            (stored as int32), ``converged (1, T)`` bool, and when it has them ``empty (1, T)``, ``sparse (1, T)``,
+            ``reinitialized (1, T)`` and ``lost (1, T)`` bool (stored as all False when absent), ``health (1, T)``
+            (finite; stored as float32, all 1 when absent) and ``quality (1, T)`` (in ``[0, 1]``, or
+            :data:`QUALITY_NOT_RECORDED`; stored as float32, all :data:`QUALITY_NOT_RECORDED` when absent). Its
+            other fields are not stored.
         attrs: must hold ``method`` and ``hand`` (strings); other string or number entries are stored too.
 
     Raises:
@@ -99,26 +113,12 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
     data["iterations"] = it.astype(np.int32)
     data["converged"] = hdf5.check_array(where, "converged", fields["converged"], ("T",), "bool", sz)
     for name in _FLAGS:
-        value = getattr(result, name, None)
-        if value is None:
-            data[name] = np.zeros(sz["T"], dtype=np.bool_)
-            continue
-        if not isinstance(value, torch.Tensor | np.ndarray):
-            raise FileFormatError(f"{where}: result.{name}: expected a tensor, got {type(value).__name__}")
-        flag = hdf5.as_numpy(value)
-        if flag.ndim < 1 or flag.shape[0] != 1:
-            raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got {name} of shape {flag.shape}")
-        data[name] = hdf5.check_array(where, name, flag[0], ("T",), "bool", sz)
-    health = getattr(result, "health", None)
-    if health is None:
-        data["health"] = np.ones(sz["T"], dtype=np.float32)
-    else:
-        if not isinstance(health, torch.Tensor | np.ndarray):
-            raise FileFormatError(f"{where}: result.health: expected a tensor, got {type(health).__name__}")
-        h = hdf5.as_numpy(health)
-        if h.ndim < 1 or h.shape[0] != 1:
-            raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got health of shape {h.shape}")
-        data["health"] = hdf5.check_array(where, "health", h[0], ("T",), "float", sz).astype(np.float32)
+        flag = _optional(where, result, name, "bool", sz)
+        data[name] = np.zeros(sz["T"], dtype=np.bool_) if flag is None else flag
+    for name, absent in _SCORES.items():
+        score = _optional(where, result, name, "float", sz)
+        data[name] = np.full(sz["T"], absent, dtype=np.float32) if score is None else score.astype(np.float32)
+    _check_quality(where, "quality", data["quality"])
     if not isinstance(attrs, dict):
         raise FileFormatError(f"{where}: attrs: expected a dict, got {type(attrs).__name__}")
     extra = hdf5.check_attrs(where, attrs, _RESERVED)
@@ -130,8 +130,32 @@ def write_result(path: str | os.PathLike, result: TrackedSequence, attrs: dict[s
         f.attrs["version"] = hdf5.FORMAT_VERSION
         for k, v in extra.items():
             f.attrs[k] = v
-        for k in _DATASETS + _FLAGS + ("health",):
+        for k in _DATASETS + _FLAGS + tuple(_SCORES):
             hdf5.create_dataset(f, k, data[k], per_frame=True)
+
+
+def _optional(where: str, result: TrackedSequence, name: str, kind: str, sz: dict[str, int]) -> np.ndarray | None:
+    """``result.name`` of one sequence as ``(T,)`` numpy, checked as ``kind`` (:func:`torchhand.data.hdf5.check_array`),
+    or None when the result has no such field."""
+    value = getattr(result, name, None)
+    if value is None:
+        return None
+    if not isinstance(value, torch.Tensor | np.ndarray):
+        raise FileFormatError(f"{where}: result.{name}: expected a tensor, got {type(value).__name__}")
+    a = hdf5.as_numpy(value)
+    if a.ndim < 1 or a.shape[0] != 1:
+        raise FileFormatError(f"{where}: result: expected one sequence (S = 1), got {name} of shape {a.shape}")
+    return hdf5.check_array(where, name, a[0], ("T",), kind, sz)
+
+
+def _check_quality(where: str, name: str, q: np.ndarray) -> None:
+    """Fit qualities ``q`` (finite): each in ``[0, 1]`` or :data:`QUALITY_NOT_RECORDED`."""
+    bad = ~(((q >= 0) & (q <= 1)) | (q == QUALITY_NOT_RECORDED))
+    if bad.any():
+        raise FileFormatError(
+            f"{where}: {name}: expected values in [0, 1] (or {QUALITY_NOT_RECORDED} where not recorded), "
+            f"got {q[bad][:5].tolist()}"
+        )
 
 
 def read_result(path: str | os.PathLike) -> dict[str, Any]:
@@ -140,9 +164,10 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
     Returns:
         ``{"pose": (T, 27), "keypoints": (T, 21, 3), "loglik": (T,), "iterations": (T,) int32,
         "converged": (T,) bool, "empty": (T,) bool, "sparse": (T,) bool, "reinitialized": (T,) bool,
-        "health": (T,) float32, "attrs": dict}``; tensors on the CPU; ``empty``, ``sparse`` and ``reinitialized``
-        all False and ``health`` all 1 for a file without them; ``attrs`` holds ``method``, ``hand`` and the
-        extra attributes (not ``format`` and ``version``).
+        "lost": (T,) bool, "health": (T,) float32, "quality": (T,) float32, "attrs": dict}``; tensors on the CPU;
+        ``empty``, ``sparse``, ``reinitialized`` and ``lost`` all False, ``health`` all 1 and ``quality`` all
+        :data:`QUALITY_NOT_RECORDED` for a file without them; ``attrs`` holds ``method``, ``hand`` and the extra
+        attributes (not ``format`` and ``version``).
 
     Raises:
         FileFormatError: naming the file and what is wrong with it.
@@ -171,18 +196,20 @@ def read_result(path: str | os.PathLike) -> dict[str, Any]:
             else:
                 hdf5.check_stored(where, ds, ("T",), np.bool_, sz)
                 out[name] = ds[()]
-        ds = hdf5.get_dataset(where, f, "health", required=False)
-        if ds is None:
-            out["health"] = np.ones(sz["T"], dtype=np.float32)
-        else:
-            hdf5.check_stored(where, ds, ("T",), np.float32, sz)
-            out["health"] = ds[()]
+        for name, absent in _SCORES.items():
+            ds = hdf5.get_dataset(where, f, name, required=False)
+            if ds is None:
+                out[name] = np.full(sz["T"], absent, dtype=np.float32)
+            else:
+                hdf5.check_stored(where, ds, ("T",), np.float32, sz)
+                out[name] = ds[()]
         attrs = {k: hdf5.attr_value(v) for k, v in f.attrs.items() if k not in _RESERVED}
     for k in ("method", "hand"):
         if not isinstance(attrs.get(k), str):
             raise FileFormatError(f"{where}: root attribute {k!r} is missing or not a string")
-    for name in ("pose", "keypoints", "health"):
+    for name in ("pose", "keypoints", *_SCORES):
         hdf5.check_values(where, name, out[name])
+    _check_quality(where, "/quality", out["quality"])
     if np.isnan(out["loglik"]).any():
         raise FileFormatError(f"{where}: /loglik: expected no NaN, got {int(np.isnan(out['loglik']).sum())}")
     result: dict[str, Any] = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in out.items()}

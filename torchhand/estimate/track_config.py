@@ -65,7 +65,8 @@ class TrackConfig:
         hull: the settings of the hull-aware fit.
         velocity: start each frame from a constant-velocity prediction of the two previous poses (False: from the
             previous pose, the paper's warm start).
-        recover: re-initialise a frame judged lost (health score below 0).
+        recover: re-initialise a frame judged lost (its fit ``lost``, quality below
+            :data:`~torchhand.estimate.likelihood.LOST_QUALITY`, or its health score below 0).
         digit_restarts: fit every frame from six starts (the prediction and the prediction with one digit reset
             to rest, :func:`~torchhand.estimate.tracker.digit_hypotheses`) and keep the best; six times the work.
 

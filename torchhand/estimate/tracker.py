@@ -35,9 +35,21 @@ __all__ = [
 class TrackResult:
     """Per-frame results, each ``(S, T, ...)``: pose ``(S, T, 27)``, keypoints ``(S, T, 21, 3)``, loglik,
     iterations, converged, empty and sparse flags ``(S, T)``, mixing weights ``(S, T, K)``, the health score
-    ``(S, T)`` (:mod:`torchhand.estimate.health`: below 0 the frame was judged lost) and ``reinitialized (S, T)``
-    bool (the frame was judged lost and re-initialised, its pose the better of the tracked fit and the
-    re-initialisation; frame 0 of ``init="auto"`` is not counted).
+    ``(S, T)``, ``reinitialized (S, T)`` bool (the frame was judged lost and re-initialised, its pose the better of
+    the tracked fit and the re-initialisation; frame 0 of ``init="auto"`` is not counted), and the fit's
+    ``quality (S, T)`` and ``lost (S, T)`` bool (of the pose kept, the re-initialisation's where it was adopted).
+
+    Two signals say whether a frame's fit can be trusted:
+
+    - ``quality`` / ``lost``, the absolute one (:class:`~torchhand.estimate.em.ECMInfo`: how well the frame's
+      voxels support the fitted hand, in ``[0, 1]``, higher is better; ``lost``: quality below
+      :data:`~torchhand.estimate.likelihood.LOST_QUALITY`): it needs no history, so it judges a sequence's first
+      frame too. 0 and not lost for a frame not fitted.
+    - ``health``, the sequence-relative one (:mod:`torchhand.estimate.health`: 1 at the sequence's running level,
+      below 0 the frame was judged lost; 1 for a frame not judged, and for the first fitted frame, which has no
+      level yet).
+
+    ``converged`` only says that the optimiser stopped, not that the fit is where the hand is.
 
     ``empty``: the frame has no voxels. ``sparse``: it has voxels, but far fewer than the hand's volume predicts
     (``ECMConfig.sparse_fraction``, see :class:`~torchhand.estimate.em.ECMInfo`); an empty frame is not sparse.
@@ -54,6 +66,8 @@ class TrackResult:
     weights: torch.Tensor
     health: torch.Tensor
     reinitialized: torch.Tensor
+    quality: torch.Tensor
+    lost: torch.Tensor
 
     def sequence(self, s: int) -> TrackResult:
         """The result of sequence ``s`` alone (leading dim kept as 1)."""
@@ -196,11 +210,13 @@ def track(
       are those of the start for all six (``hull.passes`` is not used), so that the fits are scored on the same
       voxels. After a restart is chosen, the next frame starts without a velocity.
 
-    With ``config.recover`` a frame judged lost (health score below 0, :mod:`torchhand.estimate.health` with
-    ``config.health``) is re-initialised: :func:`~torchhand.estimate.initialization.initialize` with the start as
-    one of its hypotheses; the better scoring of the tracked fit and the re-initialisation is kept, and the next
-    frame starts from it without a velocity (the health score is computed anyway; the check reads one flag per
-    frame from the device).
+    With ``config.recover`` a frame judged lost (its fit ``lost``, quality below
+    :data:`~torchhand.estimate.likelihood.LOST_QUALITY`, or its health score below 0,
+    :mod:`torchhand.estimate.health` with ``config.health``) is re-initialised:
+    :func:`~torchhand.estimate.initialization.initialize` with the start as one of its hypotheses. Of the tracked
+    fit and the re-initialisation the one not lost is kept, or when both are (or neither is) the better scoring;
+    the next frame starts from it without a velocity (the health score is computed anyway; the check reads one
+    flag per frame from the device). A frame judged lost does not move the health monitor's running level.
 
     Returns:
         A :class:`TrackResult`. Every pose lies within the joint limits. Unless ``config.ecm.voxel_size`` is given,
@@ -267,7 +283,8 @@ def track(
     monitor = HealthMonitor(model, S, config.health)
     log_weights = None
     prev2 = None
-    keys = ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights", "health", "reinitialized")
+    keys = ("pose", "loglik", "iterations", "converged", "empty", "sparse", "weights", "health", "reinitialized",
+            "quality", "lost")  # fmt: skip
     out = {k: [] for k in keys}
     for t in tqdm(range(T), desc="tracking", unit="frame", disable=not progress, leave=False):
         start = pose
@@ -282,11 +299,11 @@ def track(
         n_valid = mask_t.sum(-1)
         h = monitor.check(pts_t, fit_mask, new_pose, ~skip)
         reinit = torch.zeros_like(skip)
-        if config.recover and bool(h.lost.any()):
+        if config.recover and bool((h.lost | info.lost).any()):
             new_pose, new_lw, info, h, reinit = _recover(
                 model, pts_t, fit_mask, start, new_pose, new_lw, info, h, monitor, n_valid, ~skip, init_config
             )
-        monitor.update(h, ~skip & ~h.lost)
+        monitor.update(h, ~skip & ~h.lost & ~info.lost)
         new_pose = torch.where(skip[:, None], pose, new_pose)
         if log_weights is not None:
             new_lw = torch.where(skip[:, None], log_weights, new_lw)
@@ -304,6 +321,8 @@ def track(
         out["weights"].append(info.weights)
         out["health"].append(h.score)
         out["reinitialized"].append(reinit)
+        out["quality"].append(info.quality)
+        out["lost"].append(info.lost)
     stacked = {k: torch.stack(v, 1) for k, v in out.items()}
     kp = model.keypoints(stacked["pose"]) + offset[:, None, None]
     stacked["pose"][..., PALM_T] += offset[:, None]
@@ -340,17 +359,20 @@ def _fit_frame(model, pts, mask, start, log_weights, config: TrackConfig, ecm_co
 
 
 def _recover(model, pts, mask, start, pose, log_weights, info, h: FrameHealth, monitor, n_valid, fitted, init_config):
-    """Re-initialise the lost frames of one time step (see :func:`track`); returns the pose, log weights, ECM info
-    and health with the adopted re-initialisations, and the flags ``(S,)`` of the frames re-initialised."""
-    lost = h.lost & fitted
+    """Re-initialise the lost frames of one time step (health score below 0 or fit ``lost``, see :func:`track`);
+    returns the pose, log weights, ECM info (quality and lost flag included) and health with the adopted
+    re-initialisations, and the flags ``(S,)`` of the frames re-initialised."""
+    lost = (h.lost | info.lost) & fitted
     idx = lost.nonzero().squeeze(1)
     reinit = lost.clone()
     if idx.numel() == 0:
         return pose, log_weights, info, h, reinit
     init_config = dataclasses.replace(init_config, ecm=_config_rows(init_config.ecm, idx))
     r_pose, r_score, r_info = initialize(model, pts[idx], mask[idx], init_config, extra=start[idx, None])
+    # the fit not lost wins; between two lost (or two kept) fits, the better score
+    r_lost, t_lost = r_info.ecm.lost, info.lost[idx]
     better = torch.zeros_like(lost)
-    better[idx] = r_score > info.loglik[idx]
+    better[idx] = torch.where(r_lost == t_lost, r_score > info.loglik[idx], t_lost)
     sel = better[:, None]
     pose = pose.clone()
     pose[idx] = torch.where(sel[idx], r_pose, pose[idx])

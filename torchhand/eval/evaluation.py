@@ -261,6 +261,8 @@ def _stored_record(index: int, path: Path, identity: dict, settings: str, config
         converged=res["converged"],
         empty=res["empty"],
         sparse=res["sparse"],
+        quality=res["quality"],
+        lost=res["lost"],
         batch=int(a.get("batch", -1)),
         batch_seconds=float(a.get("batch_seconds", 0.0)),
         batch_frames=int(a.get("batch_frames", T)),
@@ -331,6 +333,8 @@ def _track_shard(model_of, indexed: list[tuple[int, Path]], config: EvalConfig) 
                     converged=r.converged[0],
                     empty=r.empty[0],
                     sparse=r.sparse[0],
+                    quality=r.quality[0].float(),  # as stored
+                    lost=r.lost[0],
                     batch=batch_no,
                     batch_seconds=dt,
                     batch_frames=frames,

@@ -67,6 +67,9 @@ class SequenceRecord:
         batch: which batch of its process tracked it. batch_seconds: that batch's tracking time.
         batch_frames: the frames of that batch (all its sequences).
         sparse: ``(T,)`` bool, frames with far fewer voxels than the hand predicts (None: not known, none counted).
+        quality: ``(T,)`` the fits' quality (:class:`~torchhand.estimate.TrackResult`; a value below 0, as
+            :data:`~torchhand.data.result.QUALITY_NOT_RECORDED`, where it was not recorded) and lost: ``(T,)``
+            bool, the fits judged lost by it (None: not known).
         resumed: the estimates come from a result file of an earlier run (``--resume``); the batch entries are
         that run's. result: the result file, relative to the report folder (None: not stored).
     """
@@ -86,6 +89,8 @@ class SequenceRecord:
     batch_seconds: float
     batch_frames: int
     sparse: torch.Tensor | None = None
+    quality: torch.Tensor | None = None
+    lost: torch.Tensor | None = None
     resumed: bool = False
     result: str | None = None
 
@@ -129,16 +134,40 @@ def sequence_name(index: int, path: str) -> str:
 
 
 def tracking_stats(
-    iterations: torch.Tensor, converged: torch.Tensor, empty: torch.Tensor, sparse: torch.Tensor | None = None
-) -> dict[str, float]:
+    iterations: torch.Tensor,
+    converged: torch.Tensor,
+    empty: torch.Tensor,
+    sparse: torch.Tensor | None = None,
+    quality: torch.Tensor | None = None,
+    lost: torch.Tensor | None = None,
+) -> dict[str, float | int | None]:
     """Mean iterations, the converged fraction and the numbers of empty and sparse frames of ``(F,)`` per-frame
-    results."""
+    results, and of the fitted frames (neither empty nor sparse) whose ``quality`` was recorded (>= 0): the lost
+    ones (``lost_frames``), their share (``lost_share``) and the mean quality (``mean_quality``); both None when
+    no fitted frame has a recorded quality (``quality`` None: none has)."""
+    fitted = ~empty.bool() if sparse is None else ~(empty.bool() | sparse.bool())
+    judged = fitted & (quality >= 0) if quality is not None else torch.zeros_like(fitted)
+    n = int(judged.sum())
+    n_lost = 0 if lost is None or not n else int((lost.bool() & judged).sum())
     return {
         "mean_iterations": float(iterations.double().mean()) if iterations.numel() else 0.0,
         "converged_fraction": float(converged.double().mean()) if converged.numel() else 0.0,
         "empty_frames": int(empty.sum()),
         "sparse_frames": 0 if sparse is None else int(sparse.sum()),
+        "lost_frames": n_lost,
+        "lost_share": n_lost / n if n else None,
+        "mean_quality": float(quality[judged].double().mean()) if n else None,
     }
+
+
+def _pooled(records: list[SequenceRecord], name: str) -> torch.Tensor | None:
+    """The records' ``name`` (``quality`` or ``lost``) pooled ``(F,)``: not recorded (-1, False) where a record has
+    none; None when none has."""
+    if all(getattr(r, name) is None for r in records):
+        return None
+    fill = -1.0 if name == "quality" else False
+    parts = [getattr(r, name) if getattr(r, name) is not None else torch.full((r.frames,), fill) for r in records]
+    return torch.cat([p.double() if name == "quality" else p.bool() for p in parts])
 
 
 def summary(records: list[SequenceRecord], failure_threshold: float) -> dict:
@@ -199,7 +228,9 @@ def build_report(
                 "reason": reason,
                 "result": r.result,
                 "metrics": summary([r], config.failure_threshold),
-                "tracking": tracking_stats(r.iterations, r.converged, r.empty, r.sparse_flags),
+                "tracking": tracking_stats(
+                    r.iterations, r.converged, r.empty, r.sparse_flags, _pooled([r], "quality"), _pooled([r], "lost")
+                ),
                 "timing": {
                     "batch": r.batch,
                     "batch_seconds": r.batch_seconds,
@@ -218,6 +249,8 @@ def build_report(
             torch.cat([r.converged for r in done]),
             torch.cat([r.empty for r in done]),
             torch.cat([r.sparse_flags for r in done]),
+            _pooled(done, "quality"),
+            _pooled(done, "lost"),
         ),
     }
     settings = {f.name: getattr(config, f.name) for f in fields(config) if f.name not in ("inputs", "out")}
@@ -239,7 +272,7 @@ def build_report(
 CSV_COLUMNS = [
     "index", "name", "path", "frames", "mean_voxels", "carved", "mean_mm", "median_mm", "worst_frame_mm", "max_mm",
     "auc", "failure_rate", "joint_angle_mean_deg", "mean_iterations", "converged_fraction", "empty_frames",
-    "batch_frames_per_second", "sparse_frames", "status",
+    "batch_frames_per_second", "sparse_frames", "lost_frames", "lost_share", "mean_quality", "status",
 ]  # fmt: skip
 
 
@@ -265,7 +298,10 @@ def write_csv(path: str | os.PathLike, sequences: list[dict]) -> None:
                     "joint_angle_mean_deg": "" if ja is None else _num(ja["mean_deg"]),
                     **{k: s["tracking"][k] for k in ("mean_iterations", "converged_fraction", "empty_frames")},
                     "batch_frames_per_second": f"{s['timing']['batch_frames_per_second']:.6g}",
-                    "sparse_frames": s["tracking"].get("sparse_frames", 0), "status": s.get("status", "ok"),
+                    "sparse_frames": s["tracking"].get("sparse_frames", 0),
+                    "lost_frames": s["tracking"].get("lost_frames", 0),
+                    **{k: _num(s["tracking"].get(k)) for k in ("lost_share", "mean_quality")},
+                    "status": s.get("status", "ok"),
                 }
             )  # fmt: skip
 

@@ -2,7 +2,8 @@
 
 A network predicts rough poses (or keypoints) from voxels; the refiner fits the hand to the voxels from there
 (:func:`torchhand.estimate.em.ecm`, coarse-to-fine from rough starts by default) and returns the refined pose,
-its keypoints and the fit's outcome per frame. How gradients pass through the fit is the ``backward`` setting
+its keypoints and the fit's outcome per frame (``converged``: the optimiser stopped; ``quality`` and ``lost``:
+whether the fit is where the hand is). How gradients pass through the fit is the ``backward`` setting
 (:mod:`torchhand.nn.implicit`): ``"none"`` (detached, the default: test-time refinement, pseudo-labels),
 ``"implicit"`` (implicit function theorem at the optimum) or ``"unroll"`` (the last ``k`` iterations).
 """
@@ -18,9 +19,10 @@ from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
 from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm
-from torchhand.estimate.likelihood import estimate_voxel_size
+from torchhand.estimate.likelihood import LOST_QUALITY, background_log_density, estimate_voxel_size, fit_quality
+from torchhand.estimate.mixture import e_step_kn, voxel_features
 from torchhand.hand.model import HandModel
-from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS
+from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_T
 from torchhand.nn.implicit import (
     BACKWARD_MODES,
     HESSIANS,
@@ -33,7 +35,7 @@ from torchhand.nn.implicit import (
     posterior_constants,
     unrolled_steps,
 )
-from torchhand.nn.loss import mixture_loglik
+from torchhand.nn.loss import mixture_loglik, segment_precisions
 
 __all__ = ["HandRefiner", "RefinerResult", "refiner_config"]
 
@@ -55,7 +57,15 @@ class RefinerResult:
         keypoints: ``(..., 21, 3)`` its keypoints (same graph).
         loglik: ``(...)`` the observed-data log-likelihood of the voxels at ``pose`` (detached; 0 for a frame not
             fitted).
-        converged: ``(...)`` bool, the fit converged (False for empty or sparse frames, which keep their start).
+        converged: ``(...)`` bool, the fit converged (False for empty or sparse frames, which keep their start):
+            the optimiser stopped, which says nothing of where it stopped. A fit left far from the voxels converges
+            too; ``lost`` says that.
+        quality: ``(...)`` in ``[0, 1]``, higher is better: how well the voxels support the refined hand
+            (:func:`~torchhand.estimate.likelihood.fit_quality` from one E-step at ``pose`` with ``log_weights``:
+            the least supported segment's voxels over those its volume predicts; 0 for a frame not fitted).
+        lost: ``(...)`` bool, a fitted frame whose ``quality`` is below
+            :data:`~torchhand.estimate.likelihood.LOST_QUALITY`: the fit is not where the hand is (a start too far
+            from the voxels, a wrong basin). The flag to filter pseudo-labels with (False for a frame not fitted).
         iterations: ``(...)`` ECM iterations (plus polishing Newton iterations).
         log_weights: ``(..., K)`` the converged mixing weights (detached).
         info: the :class:`~torchhand.estimate.em.ECMInfo` of the fit (flat batch).
@@ -67,6 +77,8 @@ class RefinerResult:
     keypoints: torch.Tensor
     loglik: torch.Tensor
     converged: torch.Tensor
+    quality: torch.Tensor
+    lost: torch.Tensor
     iterations: torch.Tensor
     log_weights: torch.Tensor
     info: ECMInfo
@@ -191,6 +203,8 @@ class HandRefiner(nn.Module):
             keypoints=shape(out["keypoints"], (NUM_KEYPOINTS, 3)),
             loglik=shape(out["loglik"]),
             converged=shape(out["converged"]),
+            quality=shape(out["quality"]),
+            lost=shape(out["lost"]),
             iterations=shape(out["iterations"]),
             log_weights=shape(out["log_weights"], (out["log_weights"].shape[-1],)),
             info=out["info"],
@@ -207,6 +221,7 @@ class HandRefiner(nn.Module):
             voxel_size = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device).expand(points.shape[0])
             fit_cfg = dataclasses.replace(cfg, voxel_size=voxel_size)
             pose, log_weights, info = ecm(model, points.detach(), mask, start, config=fit_cfg)
+        ecm_pose = pose
         fitted = ~(info.empty | info.sparse)
         converged, iterations = info.converged, info.iterations
         constants = None
@@ -253,16 +268,38 @@ class HandRefiner(nn.Module):
         with torch.no_grad():
             ll = mixture_loglik(
                 model, out_pose.detach(), points.detach(), mask, log_weights.detach(), outliers=cfg.outliers,
-                outlier_density=cfg.outlier_density, voxel_size=voxel_size, extra_variance=cfg.extra_variance,
+                outlier_density=cfg.density, voxel_size=voxel_size, extra_variance=cfg.extra_variance,
             ).sum(-1)  # fmt: skip
-        ll = torch.where(fitted, ll, torch.zeros_like(ll))
+            ll = torch.where(fitted, ll, torch.zeros_like(ll))
+            if out_pose is ecm_pose:  # the ECM fit as it is: its own quality
+                quality = info.quality
+            else:  # polished or stepped: judged where it ended
+                quality = _quality(model, out_pose.detach(), points.detach(), mask, log_weights.detach(), fit_cfg)
+                quality = torch.where(fitted, quality, torch.zeros_like(quality))
         return {
             "pose": out_pose,
             "keypoints": keypoints,
             "loglik": ll,
             "converged": converged & fitted,
+            "quality": quality,
+            "lost": fitted & (quality < LOST_QUALITY),
             "iterations": iterations,
             "log_weights": log_weights.detach(),
             "info": info,
             "constants": constants,
         }
+
+
+def _quality(model: HandModel, pose, points, mask, log_weights, config: ECMConfig) -> torch.Tensor:
+    """:func:`~torchhand.estimate.likelihood.fit_quality` ``(B,)`` of ``pose (B, 27)`` on ``points (B, N, 3)``,
+    ``mask (B, N)`` from one E-step with ``log_weights (B, K)`` and the final stage of ``config`` (its extra
+    variance and background density, its ``voxel_size (B,)``), centred on the voxels as ECM computes it."""
+    n = mask.sum(1)
+    centre = (points * mask[..., None]).sum(1) / n.clamp(min=1)[:, None]
+    pts = (points - centre[:, None]) * mask[..., None]
+    shifted = torch.cat([pose[:, PALM_T] - centre, pose[:, 3:]], -1)
+    st = model.state(shifted, "none", check=False)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    olog = background_log_density(pts, mask, config.density, config.voxel_size) if config.outliers else None
+    resp, _, _ = e_step_kn(voxel_features(pts), mask, st.means, P, logdet, log_weights, olog)
+    return fit_quality(model, resp.sum(-1), n, config.voxel_size)
