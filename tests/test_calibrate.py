@@ -89,13 +89,13 @@ def test_calibration_moves_a_scaled_hand_towards_the_truth():
     model = HandModel.from_shape(true)
     poses = random_motion(model, 6, seed=4)
     points, mask, _ = simulate_voxels(model, poses, SimulationConfig(voxel_size=0.003))
-    config = CalibrationConfig(frames=3, data_term="mixture", rounds=1, shape_iters=25)
+    config = CalibrationConfig(frames=3, data_term="mixture", rounds=1, shape_iters=100)
     shape, info = calibrate_shape(HandModel(), points, mask, poses=poses, config=config)
     assert info.frames.shape == (3,) and info.poses.shape == (3, 27) and info.vector.shape == (52,)
     assert info.rounds == 1 and len(info.objective) == 1 and info.occupancy == []
     est, ref, start = shape.to_vector(), true.to_vector(), HandShape().to_vector()
     err, err0 = (est - ref)[:30].abs(), (start - ref)[:30].abs()
-    assert float(err.mean()) < 0.85 * float(err0.mean())  # 1.18 mm from 1.49 mm at this small budget
+    assert float(err.mean()) < 0.85 * float(err0.mean())  # 1.22 mm from 1.49 mm at this small budget
     # positions are not estimated with free="sizes"
     torch.testing.assert_close(est[30:51], start[30:51], rtol=0, atol=1e-7)  # float32 rounding only
 

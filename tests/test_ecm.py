@@ -120,7 +120,7 @@ def test_bad_input(model):
 
 def test_wide_basin_converges_from_far_starts(model):
     """From joint angles 0.5 rad (one sigma) off, the coarse-to-fine stages (WIDE_BASIN) find every frame
-    where the single stage loses some."""
+    where a single stage of the diffuse density loses some."""
     truth = model.clamp(random_poses(model, 8, seed=21, rot=0.5, trans=0.05))
     pts, mask, _ = fill_frames(model, truth)
     g = torch.Generator().manual_seed(0)
@@ -128,10 +128,13 @@ def test_wide_basin_converges_from_far_starts(model):
     init[:, JOINTS] += 0.5 * torch.randn(8, NUM_JOINTS, generator=g, dtype=torch.float64)
     init[:, PALM_T] += 0.01 * torch.randn(8, 3, generator=g, dtype=torch.float64)
     init = model.clamp(init)
-    plain, _, info_plain = ecm(model, pts, mask, init)
+    plain, _, info_plain = ecm(model, pts, mask, init, config=ECMConfig(box_start=False))
+    boxed, _, _ = ecm(model, pts, mask, init)
     wide, _, info_wide = ecm(model, pts, mask, init, config=ECMConfig(coarse_to_fine=WIDE_BASIN))
     assert (_kp_err(model, wide, truth) < 0.002).all()
     assert (_kp_err(model, plain, truth) > 0.004).sum() >= 2
+    # the default's box stage before the diffuse one widens the basin too (0.6-2.3 mm here)
+    assert (_kp_err(model, boxed, truth) < 0.004).all()
     # every stage iterates at least once, and the iterations of the stages add up
     assert (info_wide.iterations >= len(WIDE_BASIN) + 1).all()
     assert info_wide.converged.all()

@@ -121,7 +121,9 @@ def test_gradcheck(model64):
 
     def losses(x):
         hyp = decode_pose(x, lower, upper, translation_scale=0.01)
-        per = hypothesis_nll(model64, hyp, points, mask, extra_variance=1e-5)
+        # the box density: under the diffuse default two hypotheses off the voxels tie (the background explains all)
+        # and winner-takes-all jumps between them
+        per = hypothesis_nll(model64, hyp, points, mask, extra_variance=1e-5, outlier_density="box")
         return winner_takes_all(per, reduction="none"), hypothesis_keypoint_error(model64, hyp, target)
 
     assert gradcheck(losses, (raw,), fast_mode=True)

@@ -42,7 +42,7 @@ def test_equals_the_estimators_e_step(model64):
     pose, points, mask = _frames(model64, 3)
     lw = initial_log_weights(model64, 3, True)
     expected = _e_step_loglik(model64, pose + 0.01, points, mask, lw)
-    got = -mixture_nll(model64, pose + 0.01, points, mask, log_weights=lw)
+    got = -mixture_nll(model64, pose + 0.01, points, mask, log_weights=lw, outlier_density="box")
     torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-8)
     assert torch.equal(
         mixture_nll(model64, pose, points, mask), mixture_nll(model64, pose, points, mask, log_weights=lw)
@@ -112,15 +112,26 @@ def test_gradcheck_points_and_pose(model64):
     pose, points, mask = _frames(model64, 2, keep=10, jitter=1e-3)
     mask[1, 7:] = False
     pose = model64.clamp(pose + 0.02)
-    assert gradcheck(lambda x: mixture_nll(model64, pose, x, mask), (points.clone().requires_grad_(),), fast_mode=True)
-    assert gradcheck(lambda p: mixture_nll(model64, p, points, mask), (pose.clone().requires_grad_(),), fast_mode=True)
+    # the box density: the diffuse default's voxel size is estimated from the detached points (a constant of the
+    # data, so finite differences in the points see it move); with it given, the pose's gradient is checked too
+    box = {"outlier_density": "box"}
+    assert gradcheck(
+        lambda x: mixture_nll(model64, pose, x, mask, **box), (points.clone().requires_grad_(),), fast_mode=True
+    )
+    assert gradcheck(
+        lambda p: mixture_nll(model64, p, points, mask, **box), (pose.clone().requires_grad_(),), fast_mode=True
+    )
+    fixed = {"voxel_size": 0.006}
+    assert gradcheck(
+        lambda p: mixture_nll(model64, p, points, mask, **fixed), (pose.clone().requires_grad_(),), fast_mode=True
+    )
 
 
 def test_gradgradcheck_points_and_pose(model64):
     pose, points, mask = _frames(model64, 1, keep=8, jitter=1e-3)
     pose = model64.clamp(pose + 0.02)
     x = points.clone().requires_grad_()
-    assert gradgradcheck(lambda x: mixture_nll(model64, pose, x, mask), (x,), fast_mode=True)
+    assert gradgradcheck(lambda x: mixture_nll(model64, pose, x, mask, outlier_density="box"), (x,), fast_mode=True)
     p = pose.clone().requires_grad_()
     assert gradgradcheck(lambda p: mixture_nll(model64, p, points, mask), (p,), fast_mode=True)
 

@@ -224,7 +224,8 @@ def _changed(value, path):
     if isinstance(value, list):
         return [*value, 1e-4] if path[-1] != "modes" else value[:1]
     if value is None:
-        return {"voxel_size": 0.003, "modes": ["open"], "solid_margin": 0.001, "ecm": {"max_iters": 3}}[path[-1]]
+        return {"voxel_size": 0.003, "modes": ["open"], "solid_margin": 0.001, "ecm": {"max_iters": 3},
+                "outlier_density": "box"}[path[-1]]  # fmt: skip
     raise AssertionError(f"no other value for {path}: {value!r}")
 
 

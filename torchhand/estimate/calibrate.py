@@ -21,8 +21,8 @@ import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError, check_mask, check_tensor
 from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm
-from torchhand.estimate.likelihood import estimate_voxel_size
-from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
+from torchhand.estimate.likelihood import background_log_density, estimate_voxel_size
+from torchhand.estimate.mixture import e_step_kn, voxel_features
 from torchhand.estimate.occupancy import nearest_cylinders, occupancy_cells, occupancy_cross_entropy, union_sdf
 from torchhand.estimate.track_config import TrackConfig
 from torchhand.estimate.tracker import track
@@ -296,8 +296,9 @@ def calibrate_shape(
     prior_mean, prior_prec = shape_prior(config, dtype=dt, device=dev)
     prior_prec = config.prior_weight * prior_prec
     feats = voxel_features(pts)
-    box = outlier_log_density(pts, msk)
     ecm_config = config.ecm or ECMConfig()
+    voxel_size = estimate_voxel_size(pts, msk) if ecm_config.voxel_size is None else ecm_config.voxel_size
+    background = background_log_density(pts, msk, ecm_config.density, voxel_size)  # the fit's own background
     extra = ecm_config.extra_variance
     lo = torch.full((SHAPE_VECTOR_SIZE,), -math.inf, dtype=dt, device=dev)
     lo[_SIZES] = config.min_size
@@ -317,7 +318,7 @@ def calibrate_shape(
         L = torch.linalg.cholesky(cov)
         logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
         P = torch.cholesky_inverse(L)
-        out = box if lw.shape[-1] == NUM_SEGMENTS + 1 else None
+        out = background if lw.shape[-1] == NUM_SEGMENTS + 1 else None
         _, _, loglik = e_step_kn(feats, msk, state.means, P, logdet, lw, out)
         d = vector - prior_mean
         return (-loglik.sum() + 0.5 * d @ prior_prec @ d) / count

@@ -14,9 +14,12 @@ import torch
 
 from torchhand.errors import DTypeError, ShapeError, check_mask, check_same_device, check_tensor
 from torchhand.estimate.likelihood import (
+    LOST_QUALITY,
+    OUTLIER_DENSITIES,
     background_log_density,
     estimate_voxel_size,
     expected_voxels,
+    fit_quality,
     initial_log_weights,
     joint_prior_logpdf,
     mixing_weight_floor,
@@ -76,16 +79,23 @@ class ECMConfig:
         support_weight: extra pull on the joints of a segment with fewer voxels than its volume predicts, per
             missing voxel (see :func:`torchhand.estimate.mstep.prior_weights`).
         extra_variance: isotropic variance (m^2) added to each segment's fixed covariance (voxel noise).
-        outlier_density: the outlier component's density in the final stage: ``"box"`` (uniform over the
-            voxels' bounding box) or ``"occupied"`` (uniform over the occupied volume, ``1 / (N v^3)``: a segment
-            keeps only the voxels it explains better than the data's own density, which makes the fit robust to
-            wrist mass and hull bulges, at the price of a narrower basin of convergence).
+        outlier_density: the background (outlier) component's density in the final stage
+            (:func:`~torchhand.estimate.likelihood.background_log_density`): ``"diffuse"`` (uniform over at least
+            twice the occupied volume, ``1 / (2 N v^3)``, or the box where that is larger: the default of the
+            exact method), ``"box"`` (uniform over the voxels' bounding box grown by 1 cm: the paper's, the default
+            of ``method="paper"``) or ``"occupied"`` (``1 / (N v^3)``, the data's own density: it explains a filled
+            hand as well as the segments do, so its fit's log-likelihood does not peak at the hand; kept for
+            comparison). None: the method's default (:attr:`density` resolves it). ``docs/likelihood.md`` has the
+            measurements behind the choice.
         outlier_cap: the outlier weight's upper bound (1 = none).
         coarse_to_fine: extra variances (m^2) of stages run first, each to convergence, with the box outlier
             density: blurred segments widen the basin of convergence for far-off starts (``WIDE_BASIN``).
         voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
             from the voxels' spacing, :func:`~torchhand.estimate.likelihood.estimate_voxel_size`).
         damping: the exact loop's Levenberg-Marquardt damping (:data:`torchhand.solver.ECM_DAMPING`).
+        box_start: with a final density other than the box and no ``coarse_to_fine`` stages, fit first with the
+            box density (a stage run to convergence at ``extra_variance``): its basin of convergence is wider (the
+            diffuse background takes the voxels an offset segment explains poorly, so they no longer pull it back).
         sparse_fraction: a frame with voxels is ``sparse`` when it has fewer than this fraction of the voxels the hand's
             volume predicts at the voxel size (:func:`~torchhand.estimate.likelihood.expected_voxels`, the voxel size
             from ``voxel_size`` or :func:`~torchhand.estimate.likelihood.estimate_voxel_size`); 0 switches the flag off.
@@ -112,13 +122,22 @@ class ECMConfig:
     relaxation: float = 1.5
     compact_fraction: float = 0.9
     extra_variance: float = 0.0
-    outlier_density: str = "occupied"
+    outlier_density: str | None = None
     outlier_cap: float = 1.0
     coarse_to_fine: tuple[float, ...] = ()
     voxel_size: float | torch.Tensor | None = None
     damping: DampingPolicy = ECM_DAMPING
     sparse_fraction: float = 0.02
     stop: str = "gain"
+    box_start: bool = True
+
+    @property
+    def density(self) -> str:
+        """The background density in use: ``outlier_density``, or the method's default when None (``"box"`` for
+        ``method="paper"``, ``"diffuse"`` for ``"exact"``)."""
+        if self.outlier_density is not None:
+            return self.outlier_density
+        return "box" if self.method == "paper" else "diffuse"
 
     @classmethod
     def low_lag(cls, **overrides) -> ECMConfig:
@@ -128,8 +147,10 @@ class ECMConfig:
         return cls(**{"stop": "step", "step_tol": 1e-3, "max_iters": 100, **overrides})
 
     def __post_init__(self):
-        if self.outlier_density not in ("box", "occupied"):
-            raise ValueError(f"ECMConfig.outlier_density: expected 'box' or 'occupied', got {self.outlier_density!r}")
+        if self.outlier_density is not None and self.outlier_density not in OUTLIER_DENSITIES:
+            raise ValueError(
+                f"ECMConfig.outlier_density: expected None or one of {OUTLIER_DENSITIES}, got {self.outlier_density!r}"
+            )
         if self.method not in ("exact", "paper"):
             raise ValueError(f"ECMConfig.method: expected 'exact' or 'paper', got {self.method!r}")
         if self.stop not in ("gain", "step"):
@@ -151,6 +172,13 @@ class ECMInfo:
             (``ECMConfig.sparse_fraction``): it keeps its starting pose too. An empty frame is ``empty``, not
             ``sparse``.
         weights: ``(B, K)`` the mixing weights (K = 17 with the outlier component).
+        quality: ``(B,)`` in ``[0, 1]``, higher is better: how well the voxels support the fitted hand
+            (:func:`~torchhand.estimate.likelihood.fit_quality`: the least supported segment's voxels over those
+            its volume predicts; 0 for a frame not fitted).
+        lost: ``(B,)`` bool, a fitted frame whose ``quality`` is below
+            :data:`~torchhand.estimate.likelihood.LOST_QUALITY` (the fit is not where the hand is; False for a
+            frame not fitted). Unlike ``converged`` (the optimiser stopped) and ``loglik`` (its value depends on
+            the frame's voxels), it says whether the result can be trusted.
     """
 
     iterations: torch.Tensor
@@ -159,6 +187,8 @@ class ECMInfo:
     empty: torch.Tensor
     sparse: torch.Tensor
     weights: torch.Tensor
+    quality: torch.Tensor
+    lost: torch.Tensor
 
 
 def check_model_dtype(model: HandModel, **tensors: torch.Tensor) -> None:
@@ -257,11 +287,24 @@ def ecm(
         result = loop(model, stage_frames, stage, pose, log_weights, skip.clone())
         pose, log_weights = result.pose, result.log_weights
         iters = iters + result.iterations
+    quality = _quality(model, stage_frames, stage, pose, log_weights, voxel_size)
+    quality = torch.where(skip, torch.zeros_like(quality), quality)
     pose[:, PALM_T] = pose[:, PALM_T] + centre
     pose = torch.where(skip[:, None], model.clamp(init), pose)
     loglik = torch.where(skip, torch.zeros_like(result.loglik), result.loglik)
-    info = ECMInfo(iters, loglik, result.converged & ~skip, empty, sparse, log_weights.exp())
+    lost = ~skip & (quality < LOST_QUALITY)
+    info = ECMInfo(iters, loglik, result.converged & ~skip, empty, sparse, log_weights.exp(), quality, lost)
     return pose, log_weights, info
+
+
+def _quality(model: HandModel, frames: Frames, stage: Stage, pose, log_weights, voxel_size) -> torch.Tensor:
+    """:func:`~torchhand.estimate.likelihood.fit_quality` ``(B,)`` of the final ``pose`` (centred) from one
+    E-step of the last stage."""
+    config = stage.config
+    st = model.state(pose, "none", check=False)
+    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    resp, _, _ = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
+    return fit_quality(model, resp.sum(-1), frames.n_valid, voxel_size)
 
 
 @dataclass(frozen=True)
@@ -300,15 +343,17 @@ def _stages(
 ) -> list[tuple[Stage, torch.Tensor | None]]:
     """The stages of a fit and their outlier log-densities ``(B,)``: each coarse-to-fine extra variance with the
     density uniform over the voxels' bounding box (wide basin), then ``config.extra_variance`` with the final
-    density (``config.outlier_density``: the box, or uniform over the occupied volume, robust: segments keep
-    only voxels they explain better than the data's own density, with the voxel edge ``voxel_size``)."""
+    density (``config.density``, with the voxel edge ``voxel_size``)."""
     box = final = None
     if config.outliers:
         box = outlier_log_density(pts, mask)
-        final = background_log_density(pts, mask, config.outlier_density, voxel_size, box=box)
+        final = background_log_density(pts, mask, config.density, voxel_size, box=box)
     floor = weight_floor(model, config)
     cap = config.outlier_cap if config.outliers and config.outlier_cap < 1 else None
-    plan = [(box, ev) for ev in config.coarse_to_fine] + [(final, config.extra_variance)]
+    plan = [(box, ev) for ev in config.coarse_to_fine]
+    if config.box_start and config.outliers and config.density != "box" and not plan:
+        plan.append((box, config.extra_variance))  # the box density's wider basin first
+    plan.append((final, config.extra_variance))
     stages = []
     for olog, ev in plan:
         cfg = config if ev == config.extra_variance else dataclasses.replace(config, extra_variance=ev)

@@ -14,6 +14,11 @@ Every caller builds its objective from these pieces: the ECM loops and :func:`~t
 - The *joint prior*: :func:`joint_prior_logpdf`, a quadratic pull of the joint angles towards the frame's start.
 - The voxel size the occupied density and the sparse flag need: :func:`estimate_voxel_size`,
   :func:`expected_voxels`.
+- The fit's *quality*: :func:`segment_support` (each segment's voxels over those its volume predicts) and
+  :func:`fit_quality` (the least supported segment's support), with :data:`LOST_QUALITY` the level below which a
+  fit is lost.
+
+``docs/likelihood.md`` has the measurements behind these choices (which background density, the quality signal).
 
 Shapes: ``B`` frames, ``N`` voxels, ``K`` components (16 segments, 17 with the background).
 """
@@ -35,10 +40,18 @@ __all__ = [
     "joint_prior_logpdf",
     "estimate_voxel_size",
     "expected_voxels",
+    "DIFFUSE_SPREAD",
+    "LOST_QUALITY",
+    "segment_support",
+    "fit_quality",
 ]
 
-#: the background's densities: uniform over the voxels' bounding box, or at least the occupied volume's
-OUTLIER_DENSITIES = ("box", "occupied")
+#: the background's densities: uniform over the voxels' bounding box (the paper's), over at least twice the
+#: occupied volume (the default), or over at least the occupied volume
+OUTLIER_DENSITIES = ("box", "diffuse", "occupied")
+
+#: ``"diffuse"``: the background spreads the voxels over at least this many times the volume they occupy
+DIFFUSE_SPREAD = 2.0
 
 #: the background's mixing-weight floor (the segments' floor is a fraction of their volume share)
 OUTLIER_WEIGHT_FLOOR = 1e-3
@@ -55,9 +68,11 @@ def background_log_density(
 
     ``density="box"``: uniform over each frame's voxel bounding box grown by 1 cm
     (:func:`~torchhand.estimate.mixture.outlier_log_density`; ``box`` is that value when the caller has it).
-    ``"occupied"``: the larger of the box density and the data's own density ``1 / (N v^3)`` for the frame's
-    ``N`` valid voxels and the voxel edge ``v`` (a number or ``(B,)``; None: :func:`estimate_voxel_size` of the
-    detached points, a property of the data rather than a function to differentiate). Differentiable in
+    ``"diffuse"``: the larger of the box density and ``1 / (s N v^3)``, uniform over :data:`DIFFUSE_SPREAD` (``s``)
+    times the volume the frame's ``N`` valid voxels of edge ``v`` occupy (``v`` a number or ``(B,)``; None:
+    :func:`estimate_voxel_size` of the detached points, a property of the data rather than a function to
+    differentiate). ``"occupied"``: the same with ``s = 1``, the data's own density (it describes a filled hand as
+    well as the segments do: with it the fit's likelihood does not peak at the hand). Differentiable in
     ``points`` through the box.
     """
     if density not in OUTLIER_DENSITIES:
@@ -69,7 +84,8 @@ def background_log_density(
     if voxel_size is None:
         voxel_size = estimate_voxel_size(points.detach(), mask)
     n = mask.sum(-1).clamp(min=1).to(points.dtype)
-    return torch.maximum(box, -torch.log(n * voxel_size**3))
+    spread = DIFFUSE_SPREAD if density == "diffuse" else 1.0
+    return torch.maximum(box, -torch.log(spread * n * voxel_size**3))
 
 
 def initial_log_weights(model: HandModel, batch: int, outliers: bool, outlier_weight: float = 0.05) -> torch.Tensor:
@@ -126,3 +142,34 @@ def estimate_voxel_size(points: torch.Tensor, mask: torch.Tensor, sample: int = 
     nn.masked_fill_(~mask[:, idx] | ~torch.isfinite(nn), float("nan"))
     v = nn.nanmedian(-1).values
     return torch.where(torch.isfinite(v), v, torch.full_like(v, 0.003))
+
+
+#: a fitted frame whose :func:`fit_quality` is below this is ``lost``
+LOST_QUALITY = 0.4
+
+
+def segment_support(
+    model: HandModel, counts: torch.Tensor, n_valid: torch.Tensor, voxel_size: float | torch.Tensor
+) -> torch.Tensor:
+    """Each segment's support ``(B, 16)``: its voxels (the E-step's ``counts (B, 16)``) over the voxels its volume
+    share predicts of the hand, capped at 1.
+
+    The hand's voxels are taken as the fewer of the frame's ``n_valid (B,)`` voxels and the number its volume
+    predicts at ``voxel_size`` (:func:`expected_voxels`): clutter or a hull's phantom volume add voxels the hand
+    does not hold, and where the voxel size is underestimated (jittered voxels look closer together) the
+    prediction is too large and the frame's own count is the better bound.
+    """
+    share = model.segment_volumes / model.segment_volumes.sum()
+    expected = expected_voxels(model, voxel_size)
+    hand = torch.minimum(n_valid.to(counts.dtype), torch.as_tensor(expected, dtype=counts.dtype, device=counts.device))
+    return (counts / (hand.clamp(min=1)[..., None] * share)).clamp(max=1.0)
+
+
+def fit_quality(
+    model: HandModel, counts: torch.Tensor, n_valid: torch.Tensor, voxel_size: float | torch.Tensor
+) -> torch.Tensor:
+    """The fit's quality ``(B,)`` in ``[0, 1]``, higher is better: the support of its least supported segment
+    (:func:`segment_support`). 1 when every segment holds the voxels its volume predicts; a fit off the voxels,
+    or with a digit where there are none, has a segment that explains few voxels and scores near 0. A fit is
+    ``lost`` below :data:`LOST_QUALITY`."""
+    return segment_support(model, counts, n_valid, voxel_size).amin(-1)

@@ -92,7 +92,7 @@ def negative_log_posterior(
     cfg = constants.config
     nll = mixture_nll(
         model, pose, points, mask, constants.log_weights, outliers=cfg.outliers,
-        outlier_density=cfg.outlier_density, voxel_size=constants.voxel_size, extra_variance=cfg.extra_variance,
+        outlier_density=cfg.density, voxel_size=constants.voxel_size, extra_variance=cfg.extra_variance,
     )  # fmt: skip
     tie = -joint_prior_logpdf(pose, model.clamp(init_pose), constants.joint_weights)
     out = nll + tie
@@ -118,7 +118,7 @@ def posterior_constants(
     shifted = torch.cat([pose[:, PALM_T] - centre, pose[:, 3:]], -1)
     st = model.state(shifted, "none", check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-    olog = background_log_density(pts, mask, config.outlier_density, voxel_size) if config.outliers else None
+    olog = background_log_density(pts, mask, config.density, voxel_size) if config.outliers else None
     resp, _, _ = e_step_kn(voxel_features(pts), mask, st.means, P, logdet, log_weights, olog)
     counts = sufficient_statistics_kn(voxel_features(pts), resp).counts
     pw = prior_weights(model, counts, config.prior_weight, config.support_weight)
@@ -153,7 +153,7 @@ def gauss_newton_hessian(
     st = model.state(x, "segments", check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], cfg.extra_variance)
     feats = voxel_features(pts)
-    olog = background_log_density(pts, mask, cfg.outlier_density, constants.voxel_size) if cfg.outliers else None
+    olog = background_log_density(pts, mask, cfg.density, constants.voxel_size) if cfg.outliers else None
     resp, _, _ = e_step_kn(feats, mask, st.means, P, logdet, constants.log_weights, olog)
     stats = sufficient_statistics_kn(feats, resp)
     _, J = ExactObjective(model, stats, x, constants.joint_weights, cfg.extra_variance)(x, st)
@@ -271,7 +271,7 @@ def unrolled_steps(
     centre = (points * mask[..., None]).sum(1) / mask.sum(1).clamp(min=1)[:, None]
     pts = (points - centre[:, None]) * mask[..., None]
     feats = voxel_features(pts)
-    olog = background_log_density(pts, mask, config.outlier_density, voxel_size) if config.outliers else None
+    olog = background_log_density(pts, mask, config.density, voxel_size) if config.outliers else None
     prior_pose = model.clamp(init_pose)
     prior_pose = torch.cat([prior_pose[:, PALM_T] - centre, prior_pose[:, 3:]], -1)
     x = torch.cat([pose[:, PALM_T].detach() - centre, pose[:, 3:].detach()], -1)

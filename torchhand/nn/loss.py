@@ -95,7 +95,7 @@ def mixture_loglik(
     log_weights: torch.Tensor | None = None,
     outliers: bool = True,
     outlier_weight: float = 0.05,
-    outlier_density: str = "box",
+    outlier_density: str = "diffuse",
     voxel_size: float | torch.Tensor | None = None,
     extra_variance: float = 0.0,
     centre: bool = True,
@@ -153,7 +153,7 @@ def mixture_nll(
     log_weights: torch.Tensor | None = None,
     outliers: bool = True,
     outlier_weight: float = 0.05,
-    outlier_density: str = "box",
+    outlier_density: str = "diffuse",
     voxel_size: float | torch.Tensor | None = None,
     extra_variance: float = 0.0,
     centre: bool = True,
@@ -169,9 +169,12 @@ def mixture_nll(
             (default: the segments' volume shares and ``outlier_weight``, :func:`~torchhand.estimate.em.ecm`'s
             start; pass ``ecm``'s returned weights to score its fit).
         outliers: include the uniform outlier component.
-        outlier_density: ``"box"`` (uniform over the voxels' bounding box grown by 1 cm; differentiable in the
-            points) or ``"occupied"`` (at least ``1 / (N v^3)`` with the voxel edge ``voxel_size``, which when
-            None is estimated from the detached points, a constant of the data).
+        outlier_density: the background density
+            (:func:`~torchhand.estimate.likelihood.background_log_density`): ``"diffuse"`` (the default, as
+            :func:`~torchhand.estimate.em.ecm`'s exact method: at least ``1 / (2 N v^3)`` with the voxel edge
+            ``voxel_size``, which when None is estimated from the detached points, a constant of the data),
+            ``"box"`` (uniform over the voxels' bounding box grown by 1 cm; differentiable in the points) or
+            ``"occupied"`` (at least ``1 / (N v^3)``).
         extra_variance: isotropic variance (m^2) added to every segment's covariance (the estimator's
             coarse-to-fine blur; ``WIDE_BASIN`` values widen the loss's basin too).
         centre: compute on points and means shifted by each frame's voxel centroid (the same value; the float32
