@@ -19,6 +19,7 @@ from benchmarks.calibrate import CalibrateBenchConfig
 from benchmarks.ecm import EcmBenchConfig
 from benchmarks.init import InitBenchConfig
 from benchmarks.labels import LabelsBenchConfig
+from benchmarks.likelihood import STARTS, LikelihoodBenchConfig, roc_auc
 from benchmarks.mismatch import MismatchBenchConfig
 from benchmarks.model import ModelBenchConfig
 from benchmarks.observe import ObserveBenchConfig
@@ -107,6 +108,8 @@ def tiny_run(tmp_path_factory):
         "calibrate": CalibrateBenchConfig(hands=1, motion_frames=4, frames=2, voxel_size=0.005, rounds=1,
                                           shape_iters=3, occupancy_iters=3, **common),
         "mismatch": MismatchBenchConfig.for_device("cpu", quick=True, timing=TINY_TIMING, out_dir=str(out)),
+        "likelihood": LikelihoodBenchConfig(frames=2, voxel_sizes=(0.006,), hull_voxel_sizes=(), clutter=(0.1,),
+                                            random_hands=1, densities=("diffuse",), **common),
     }  # fmt: skip
     path = out / "all.json"
     runner.run_suites(configs, json_path=path, threads=1, show=False)
@@ -310,6 +313,88 @@ def test_refiner_suite(tiny_run):
     assert mem["none"] == 0 and mem["unroll unroll_steps=3"] > mem["unroll unroll_steps=1"] > 0 and mem["implicit"] > 0
     assert s["gauss_newton_gradient_error"]["median"] >= 0
     assert list(s["targets"].values()) == ["not measured (compile_step=False)"]
+
+
+LIKELIHOOD_TARGETS = {
+    "ranking filled>=0.99",
+    "ranking hull>=0.95",
+    "background within 0.05 filled>=0.95",
+    "background within 0.05 hull>=0.95",
+    "forearm median_mm<=2",
+    "forearm max_mm<=4",
+    "quality auc filled>=0.99",
+    "quality auc hull>=0.97",
+    "lost detected filled>=0.95",
+    "lost false alarms filled<=0.02",
+    "lost detected hull>=0.95",
+    "lost false alarms hull<=0.02",
+}
+SHARES = ("background_within", "ranking", "quality_auc", "lost_detected", "lost_false_alarms")
+
+
+def _check_likelihood_scores(r: dict, frames: int) -> None:
+    """One row's (or pooled entry's) numbers are finite and in range; shares in [0, 1] or None (nothing to judge)."""
+    assert 0 <= r["truth_median_mm"] <= r["truth_max_mm"] and math.isfinite(r["truth_max_mm"]), r
+    assert 0 <= r["share_median"] < 1 and 0 <= r["background_median"] <= 1, r
+    assert 0 <= r["far_pairs"] <= frames * (len(STARTS) - 1) and r["good_fits"] + r["bad_fits"] <= frames * len(STARTS)
+    for k in SHARES:
+        assert r[k] is None or 0 <= r[k] <= 1, (k, r)
+    assert (r["ranking"] is None) == (r["far_pairs"] == 0)
+    assert (r["quality_auc"] is None) == (r["good_fits"] == 0 or r["bad_fits"] == 0)
+
+
+def test_likelihood_suite(tiny_run):
+    s = tiny_run[0]["suites"]["likelihood"]
+    assert [r["data"] for r in s["rows"]] == ["filled 6 mm clean", "filled 6 mm 10%", "filled 6 mm forearm",
+                                              "random hands 4 mm clean"]  # fmt: skip
+    for r in s["rows"]:
+        _check_likelihood_scores(r, 2)
+    assert [(p["kind"], p["data_sets"]) for p in s["summary"]] == [("filled", 4)]
+    assert set(s["targets"]["diffuse"]) == LIKELIHOOD_TARGETS
+
+
+def test_roc_auc_is_the_pairwise_share():
+    g = torch.Generator().manual_seed(0)
+    pos, neg = torch.randint(0, 6, (40,), generator=g).double(), torch.randint(0, 5, (30,), generator=g).double()
+    naive = (pos[:, None] > neg).double().mean() + 0.5 * (pos[:, None] == neg).double().mean()  # ties count half
+    assert roc_auc(pos, neg) == pytest.approx(float(naive))
+    assert roc_auc([2.0, 3.0], [1.0]) == 1.0 and roc_auc([1.0], [2.0, 3.0]) == 0.0 and roc_auc([1.0], [1.0]) == 0.5
+    assert roc_auc([], [1.0]) is None and roc_auc([1.0], []) is None
+
+
+@pytest.mark.slow
+def test_likelihood_suite_quick_from_the_cli(tmp_path, capsys):
+    assert main(["bench", "--suite", "likelihood", "--quick", "--out", str(tmp_path), "--threads", "1"]) == 0
+    res = _strict_json(tmp_path / "bench_likelihood_cpu.json")
+    s = res["suites"]["likelihood"]
+    _check_suite_record(s, "likelihood")
+    assert res["quick"] is True and set(s) == {"config", "calibration_ms", "wall_s", "rows", "summary", "targets",
+                                               "starts"}  # fmt: skip
+    cfg = s["config"]
+    assert cfg["frames"] == 4 and cfg["densities"] == ["diffuse"] and cfg["hull_voxel_sizes"] == []
+    assert s["starts"] == list(STARTS)
+    names = [f"filled 6 mm {c}" for c in ("clean", "5%", "10%", "20%", "forearm")] + ["random hands 4 mm clean"]
+    assert [r["data"] for r in s["rows"]] == names and {r["density"] for r in s["rows"]} == {"diffuse"}
+    for r in s["rows"]:
+        _check_likelihood_scores(r, 4)
+        assert r["kind"] == "filled" and r["frames"] == 4 and r["voxels"] > 0 and r["fit_s"] > 0
+        assert r["ms_per_fit"] == pytest.approx(r["fit_s"] * 1e3 / (4 * len(STARTS)))
+        if r["clutter"].endswith("%"):  # the clutter share is the one asked for
+            assert r["share_median"] == pytest.approx(float(r["clutter"][:-1]) / 100, abs=0.005)
+        elif r["clutter"] == "clean":
+            assert r["share_median"] == 0
+        else:
+            assert 0 < r["share_median"] < 1  # the forearm's voxels
+    (pooled,) = s["summary"]
+    assert pooled["kind"] == "filled" and pooled["data_sets"] == 6
+    _check_likelihood_scores(pooled, 6 * 4)
+    assert 0 <= pooled["forearm_median_mm"] <= pooled["forearm_max_mm"]
+    targets = s["targets"]["diffuse"]
+    assert set(targets) == LIKELIHOOD_TARGETS and all(v in (True, False, None) for v in targets.values())
+    assert all(v is None for k, v in targets.items() if " hull" in k)  # quick: no hulls
+    assert all(v is not None for k, v in targets.items() if "filled" in k or "forearm" in k)
+    out = capsys.readouterr().out
+    assert "fits started at the truth" in out and "targets (issue 20), density 'diffuse'" in out
 
 
 @pytest.mark.slow

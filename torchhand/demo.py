@@ -1,7 +1,8 @@
 """``torchhand demo``: the paper's experiment on built-in data, end to end, in well under a minute on a CPU.
 
 Simulates the paper's 50-frame wave twice (filled-cylinder voxels; silhouettes from 8 cameras carved into a
-visual hull), tracks both with the exact and the paper M-step, prints a table and writes figures and
+visual hull), tracks both with the exact (on the hull: hull-aware, with the cameras' centres) and the paper M-step
+(with the paper's background density and warm start), prints a table and writes figures and
 ``results.json``; with ``view`` also ``demo.rrd``, a rerun recording of every fit (:mod:`torchhand.view`).
 """
 
@@ -75,9 +76,13 @@ def run_demo(config: DemoConfig) -> dict:
         for method in config.methods:
             steps.set_postfix_str(f"{variant}, {method}")
             t0 = time.perf_counter()
-            # the paper's method with the paper's warm start (previous estimate); ours with the default prediction
-            protocol = TrackConfig(ecm=ECMConfig(method=method), velocity=method == "exact")
-            res = track(model, p[None], m[None], init_pose=gt[:1], config=protocol)
+            # the paper's method with the paper's warm start (previous estimate) and its background (the box); ours
+            # with the default prediction and, on the hull, the cameras' centres (the hull-aware fit: the model's
+            # own phantom volume is left out, see torchhand.estimate.hull)
+            hull_aware = method == "exact" and variant != "cylinders"
+            protocol = TrackConfig(ecm=ECMConfig(method=method), velocity=method == "exact", hull_aware=hull_aware)
+            centers = rig.centers().to(model.dtype) if hull_aware else None
+            res = track(model, p[None], m[None], init_pose=gt[:1], config=protocol, camera_centers=centers)
             sec = time.perf_counter() - t0
             s = summarize(res.keypoints[0], model.keypoints(gt), res.pose[0], gt)
             tracks[(variant, method)] = res
@@ -93,6 +98,7 @@ def run_demo(config: DemoConfig) -> dict:
                     "frames_per_s": config.frames / sec,
                     "x_paper_speed": PAPER_SECONDS_PER_FRAME * config.frames / sec,
                     "em_iters": res.iterations.float().mean().item(),
+                    "lost": int(res.lost.sum()),
                 }
             )
             steps.update()

@@ -21,7 +21,7 @@ import torch
 
 from torchhand.errors import ModelError, ShapeError, TorchhandError, check_mask, check_tensor
 from torchhand.estimate.em import ECMConfig, ECMInfo, check_model_dtype, ecm
-from torchhand.estimate.likelihood import background_log_density, estimate_voxel_size
+from torchhand.estimate.likelihood import background_log_density, estimate_voxel_size, gaussian_precisions
 from torchhand.estimate.mixture import e_step_kn, voxel_features
 from torchhand.estimate.occupancy import nearest_cylinders, occupancy_cells, occupancy_cross_entropy, union_sdf
 from torchhand.estimate.track_config import TrackConfig
@@ -305,7 +305,6 @@ def calibrate_shape(
 
     free = _SIZES if config.free == "sizes" else list(range(SHAPE_VECTOR_SIZE))
     free_idx = torch.tensor(free, device=dev)
-    eye = torch.eye(3, dtype=dt, device=dev)
     count = msk.sum().clamp(min=1).to(dt)
     # the shape in millimetres from the start, the poses' translations in millimetres and angles in 10 mrad (about
     # the same voxel displacement): L-BFGS sees parameters of like scales
@@ -314,10 +313,7 @@ def calibrate_shape(
 
     def nll(vector, p, lw):
         state = torch.func.functional_call(hand, {"shape_vector": vector}, (p,))
-        cov = state.covariances + extra * eye
-        L = torch.linalg.cholesky(cov)
-        logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-        P = torch.cholesky_inverse(L)
+        P, logdet = gaussian_precisions(state.covariances, extra)
         out = background if lw.shape[-1] == NUM_SEGMENTS + 1 else None
         _, _, loglik = e_step_kn(feats, msk, state.means, P, logdet, lw, out)
         d = vector - prior_mean

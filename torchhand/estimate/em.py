@@ -23,6 +23,7 @@ from torchhand.estimate.likelihood import (
     initial_log_weights,
     joint_prior_logpdf,
     mixing_weight_floor,
+    segment_precisions,
 )
 from torchhand.estimate.mixture import (
     Statistics,
@@ -32,7 +33,7 @@ from torchhand.estimate.mixture import (
     update_log_weights,
     voxel_features,
 )
-from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights, segment_shape
+from torchhand.estimate.mstep import ExactObjective, paper_m_step, prior_weights
 from torchhand.estimate.stages import ExactState, Frames, StageResult
 from torchhand.hand.model import HandModel
 from torchhand.hand.state import HandState, Jacobians, retract_pose
@@ -205,15 +206,6 @@ def check_model_dtype(model: HandModel, **tensors: torch.Tensor) -> None:
             )
 
 
-def _precisions(model: HandModel, R: torch.Tensor, extra_variance: float):
-    lam, U = segment_shape(model)
-    lam = lam + extra_variance
-    Q = R @ U
-    P = Q @ torch.diag_embed(1.0 / lam) @ Q.transpose(-1, -2)
-    logdet = lam.log().sum(-1).expand(R.shape[0], -1)
-    return P, logdet
-
-
 @torch.no_grad()
 def ecm(
     model: HandModel,
@@ -302,7 +294,7 @@ def _quality(model: HandModel, frames: Frames, stage: Stage, pose, log_weights, 
     E-step of the last stage."""
     config = stage.config
     st = model.state(pose, "none", check=False)
-    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
     resp, _, _ = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
     return fit_quality(model, resp.sum(-1), frames.n_valid, voxel_size)
 
@@ -372,7 +364,7 @@ def _e_step(
     """The E-step of ``frames`` at ``pose (B, 27)`` with ``log_weights (B, K)``, and what follows from it."""
     config = stage.config
     st = model.state(pose, jacobians, check=False)
-    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
     resp, resp_out, ll = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
     stats = sufficient_statistics_kn(frames.features, resp)
     pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
@@ -538,7 +530,7 @@ def ecm_step(
     """
     config = config or ECMConfig()
     st = model.state(pose, "segments", check=False)
-    P, logdet = _precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
     resp, resp_out, ll = e_step_kn(features, mask, st.means, P, logdet, log_weights, outlier_log)
     stats = sufficient_statistics_kn(features, resp)
     pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)

@@ -32,9 +32,8 @@ from dataclasses import dataclass
 
 import torch
 
-from torchhand.estimate.likelihood import initial_log_weights
+from torchhand.estimate.likelihood import initial_log_weights, segment_precisions
 from torchhand.estimate.mixture import e_step_kn, outlier_log_density, voxel_features
-from torchhand.estimate.mstep import segment_shape
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_PARAMS, PALM_T
 
@@ -116,11 +115,7 @@ def fit_terms(
     p = pose.clone()
     p[:, PALM_T] = p[:, PALM_T] - c
     st = model.state(p.reshape(S, NUM_PARAMS), check=False)
-    lam, U = segment_shape(model)
-    lam = lam + extra_variance
-    Q = st.T_world_segment[..., :3, :3] @ U
-    P = Q @ torch.diag_embed(1.0 / lam) @ Q.transpose(-1, -2)
-    logdet = lam.log().sum(-1).expand(S, -1)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], extra_variance)
     lw = initial_log_weights(model, S, True)
     resp, resp_out, ll = e_step_kn(voxel_features(pts), mask, st.means, P, logdet, lw, outlier_log_density(pts, mask))
     nf = n.to(points.dtype)

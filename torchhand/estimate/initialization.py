@@ -25,10 +25,11 @@ The fit runs in stages, each one batched call over all frames x hypotheses, cutt
    voxels;
 3. *final*: the ``finalists`` best run the final ECM stage (the given ``ECMConfig``) on all voxels, with tight
    tolerances; the best log-posterior (the final log-likelihood, minus ``prior_weight`` times the pose prior's
-   energy) wins.
+   energy) among the fits not ``lost`` (:attr:`~torchhand.estimate.em.ECMInfo.lost`: a segment without the
+   voxels its volume predicts) wins, or among all when every one is lost.
 
 ``side="auto"`` runs both hands (the model and its mirror image) and keeps, per frame, the side whose best
-fit scores higher.
+fit is not lost, or scores higher when neither (or both) is.
 
 Autograd is cut off on purpose: the result is a starting point (a discrete choice among fits), computed under
 ``torch.no_grad``.
@@ -443,7 +444,9 @@ def _run_side(
         fscore = fscore - config.prior_weight * prior.energy(fpose)
     fscore = fscore.reshape(B, F)
     fpose = fpose.reshape(B, F, NUM_PARAMS)
-    w = fscore.argmax(1)
+    # the best-scoring finalist among those not lost (ECMInfo.lost: the voxels do not support the hand), if any
+    lost = info.lost.reshape(B, F)
+    w = torch.where(lost & (~lost).any(1, keepdim=True), -math.inf, fscore).argmax(1)
     win = fin[rows, w]  # index into the L refined
     flat = rows * F + w
     win_info = ECMInfo(*(getattr(info, f.name)[flat] for f in dataclasses.fields(ECMInfo)))
@@ -533,7 +536,9 @@ def initialize(
     labels = [name] * B
     if len(runs) == 2:
         other_name, o = runs[1]
-        use = o["score"] > out["score"]  # (B,)
+        # the side whose fit is not lost, else the higher score
+        a_lost, b_lost = out["ecm"].lost, o["ecm"].lost
+        use = torch.where(a_lost == b_lost, o["score"] > out["score"], a_lost)  # (B,)
         labels = [other_name if u else name for u in use.tolist()]
         out = _merge(out, o, use)
     info = InitInfo(

@@ -3,8 +3,8 @@
 Every caller builds its objective from these pieces: the ECM loops and :func:`~torchhand.estimate.em.ecm_step`,
 :func:`torchhand.nn.mixture_nll` and the implicit gradients, health, initialisation and calibration.
 
-- The *segments*: 16 Gaussians, posed by the kinematics (:mod:`torchhand.estimate.mixture` has the E-step
-  kernels that evaluate them).
+- The *segments*: 16 Gaussians, posed by the kinematics, their precisions from :func:`segment_precisions`
+  (:mod:`torchhand.estimate.mixture` has the E-step kernels that evaluate them).
 - The *background* (the outlier component): :func:`background_log_density`, uniform over the voxels' bounding box
   grown by 1 cm (``"box"``, the paper's), or at least the data's own density ``1 / (N v^3)`` (``"occupied"``,
   with the voxel edge ``v`` from :func:`estimate_voxel_size` unless given).
@@ -32,6 +32,8 @@ from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS
 
 __all__ = [
+    "segment_precisions",
+    "gaussian_precisions",
     "OUTLIER_DENSITIES",
     "OUTLIER_WEIGHT_FLOOR",
     "background_log_density",
@@ -55,6 +57,31 @@ DIFFUSE_SPREAD = 2.0
 
 #: the background's mixing-weight floor (the segments' floor is a fraction of their volume share)
 OUTLIER_WEIGHT_FLOOR = 1e-3
+
+
+def segment_precisions(
+    model: HandModel, rotations: torch.Tensor, extra_variance: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Precisions ``(B, 16, 3, 3)`` and log-determinants ``(B, 16)`` of the posed segments' covariances.
+
+    ``Sigma_k = R_k (C_k + v I) R_k^T`` for the segment rotations ``rotations (B, 16, 3, 3)``, the model's local
+    covariances ``C_k`` (``model.segment_covariances_local``) and the extra variance ``v`` (m^2), so ``P_k = R_k
+    (C_k + v I)^-1 R_k^T``; the inverse and the log-determinant come from a Cholesky factor of the 16 local ``3 x 3``
+    matrices, differentiable (twice) in a learnable shape. Every caller's Gaussians (the ECM loops, the loss, the
+    implicit gradients, health, calibration) come from here.
+    """
+    C_inv, logdet = gaussian_precisions(model.segment_covariances_local.to(rotations.dtype), extra_variance)
+    P = rotations @ C_inv @ rotations.transpose(-1, -2)
+    return P, logdet.expand(rotations.shape[0], -1)
+
+
+def gaussian_precisions(covariances: torch.Tensor, extra_variance: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse ``(..., 3, 3)`` and log-determinant ``(...)`` of ``covariances + v I`` (``(..., 3, 3)``), from a
+    Cholesky factor (differentiable twice): the segments' Gaussians of :func:`segment_precisions`, and of a caller
+    that has the posed covariances (calibration's)."""
+    C = covariances + extra_variance * torch.eye(3, dtype=covariances.dtype, device=covariances.device)
+    L = torch.linalg.cholesky(C)
+    return torch.cholesky_inverse(L), 2 * torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
 
 
 def background_log_density(

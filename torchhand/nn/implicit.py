@@ -32,12 +32,12 @@ from dataclasses import dataclass
 import torch
 
 from torchhand.estimate.em import ECMConfig, ecm_step
-from torchhand.estimate.likelihood import background_log_density, joint_prior_logpdf
+from torchhand.estimate.likelihood import background_log_density, joint_prior_logpdf, segment_precisions
 from torchhand.estimate.mixture import e_step_kn, sufficient_statistics_kn, voxel_features
 from torchhand.estimate.mstep import ExactObjective, prior_weights
 from torchhand.hand.model import HandModel
 from torchhand.layout import PALM_T
-from torchhand.nn.loss import mixture_nll, segment_precisions
+from torchhand.nn.loss import mixture_nll
 
 __all__ = [
     "BACKWARD_MODES",

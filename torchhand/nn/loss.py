@@ -21,33 +21,19 @@ import torch
 from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
-from torchhand.estimate.likelihood import OUTLIER_DENSITIES, background_log_density, initial_log_weights
+from torchhand.estimate.likelihood import (
+    OUTLIER_DENSITIES,
+    background_log_density,
+    initial_log_weights,
+    segment_precisions,
+)
 from torchhand.estimate.mixture import log_gaussians_kn, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_COMPONENTS, NUM_PARAMS, NUM_SEGMENTS
 
-__all__ = ["mixture_nll", "mixture_loglik", "segment_precisions", "MixtureLoss"]
+__all__ = ["mixture_nll", "mixture_loglik", "MixtureLoss"]
 
 _REDUCTIONS = ("none", "mean", "sum")
-
-
-def segment_precisions(
-    model: HandModel, rotations: torch.Tensor, extra_variance: float = 0.0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Precisions ``(B, 16, 3, 3)`` and log-determinants ``(B, 16)`` of the posed segments' covariances.
-
-    ``Sigma_k = R_k (C_k + v I) R_k^T`` for the segment rotations ``rotations (B, 16, 3, 3)`` and the model's local
-    covariances ``C_k`` (``model.segment_covariances_local``), so ``P_k = R_k (C_k + v I)^-1 R_k^T``; the inverse
-    and the log-determinant come from a Cholesky factor of the 16 local ``3 x 3`` matrices (differentiable in the
-    model's shape, twice). The same Gaussians as the estimator's (which builds them from the eigen-decomposition).
-    """
-    C = model.segment_covariances_local.to(rotations.dtype)
-    C = C + extra_variance * torch.eye(3, dtype=C.dtype, device=C.device)
-    L = torch.linalg.cholesky(C)
-    C_inv = torch.cholesky_inverse(L)
-    logdet = 2 * torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
-    P = rotations @ C_inv @ rotations.transpose(-1, -2)
-    return P, logdet.expand(rotations.shape[0], -1)
 
 
 def _check(model, pose, points, mask, log_weights):

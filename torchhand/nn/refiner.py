@@ -19,7 +19,13 @@ from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
 from torchhand.estimate.em import WIDE_BASIN, ECMConfig, ECMInfo, ecm
-from torchhand.estimate.likelihood import LOST_QUALITY, background_log_density, estimate_voxel_size, fit_quality
+from torchhand.estimate.likelihood import (
+    LOST_QUALITY,
+    background_log_density,
+    estimate_voxel_size,
+    fit_quality,
+    segment_precisions,
+)
 from torchhand.estimate.mixture import e_step_kn, voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_T
@@ -35,7 +41,7 @@ from torchhand.nn.implicit import (
     posterior_constants,
     unrolled_steps,
 )
-from torchhand.nn.loss import mixture_loglik, segment_precisions
+from torchhand.nn.loss import mixture_loglik
 
 __all__ = ["HandRefiner", "RefinerResult", "refiner_config"]
 
