@@ -32,6 +32,7 @@ from benchmarks import (
     ecm,
     init,
     labels,
+    likelihood,
     mismatch,
     model,
     observe,
@@ -59,7 +60,7 @@ __all__ = [
 SUITES: dict[str, Suite] = {s.name: s for s in (model.SUITE, observe.SUITE, ecm.SUITE, accuracy.SUITE,
                                                 baseline.SUITE, startup.SUITE, prior.SUITE, labels.SUITE,
                                                 init.SUITE, refiner.SUITE, calibrate.SUITE,
-                                                mismatch.SUITE)}  # fmt: skip
+                                                mismatch.SUITE, likelihood.SUITE)}  # fmt: skip
 #: ``torchhand bench`` without ``--suite``: suites and the settings that keep it to what it ran before suites
 DEFAULT_RUN: dict[str, dict] = {
     "observe": {"workloads": ("carving",)},
