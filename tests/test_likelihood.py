@@ -82,9 +82,12 @@ def test_the_estimators_loglik_is_mixture_nll_of_its_fit(frames):
     voxel size, is the ``ECMInfo.loglik`` the estimator reports (the fixed point of its E-step)."""
     model, truth, points, mask = frames
     v = estimate_voxel_size(points, mask)
-    for density in ("occupied", "box"):
+    for density in (None, "occupied", "box"):  # None: the default, the diffuse density with the forearm term
         cfg = ECMConfig(outlier_density=density, voxel_size=v, tol=1e-9, step_tol=1e-9, max_iters=200)
         pose, lw, info = ecm(model, points, mask, truth, config=cfg)
-        assert bool(info.converged.all())
-        nll = mixture_nll(model, pose, points, mask, log_weights=lw, outlier_density=density, voxel_size=v)
+        assert bool(info.converged.all()) and info.forearm.shape == (len(truth), 13)
+        kw = {} if density is None else {"outlier_density": density}  # mixture_nll's defaults are the fit's
+        nll = mixture_nll(model, pose, points, mask, log_weights=lw, voxel_size=v, forearm=info.forearm, **kw)
         torch.testing.assert_close(-nll, info.loglik, rtol=1e-6, atol=1e-4)
+        without = mixture_nll(model, pose, points, mask, log_weights=lw, voxel_size=v, **kw)
+        assert bool((without != nll).all())  # the forearm term is part of the model

@@ -38,6 +38,9 @@ CHECKS = {
     "hull-restarts": (r"^with digit restarts: mean keypoint error ([0-9.]+) mm", 4.0),
     # mm, the worst length or radius of a randomly scaled hand calibrated from the default one (6.19 mm before)
     "calibration": (r"-> ([0-9.]+) mm off", 2.0),
+    # docs/likelihood.md: fits from the truth are not lost, fits left 1 m from the voxels are (quality below 0.4)
+    "likelihood": (r"^from the truth: quality [0-9.]+, lost (\d+) of 4", 1),
+    "likelihood-far": (r"^from 1 m away: quality ([0-9.]+), lost 4 of 4", 0.4),
 }
 
 

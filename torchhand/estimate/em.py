@@ -17,12 +17,15 @@ from torchhand.estimate.likelihood import (
     LOST_QUALITY,
     OUTLIER_DENSITIES,
     background_log_density,
+    background_with_forearm,
     estimate_voxel_size,
     expected_voxels,
-    fit_quality,
+    forearm_start,
+    forearm_update,
     initial_log_weights,
     joint_prior_logpdf,
     mixing_weight_floor,
+    pose_quality,
     segment_precisions,
 )
 from torchhand.estimate.mixture import (
@@ -94,6 +97,10 @@ class ECMConfig:
         voxel_size: voxel edge for the occupied density, a number or per frame ``(B,)`` (default: estimated
             from the voxels' spacing, :func:`~torchhand.estimate.likelihood.estimate_voxel_size`).
         damping: the exact loop's Levenberg-Marquardt damping (:data:`torchhand.solver.ECM_DAMPING`).
+        forearm: the background includes a forearm term (:func:`~torchhand.estimate.likelihood.forearm_start`,
+            :func:`~torchhand.estimate.likelihood.forearm_update`): a Gaussian beyond the wrist, fitted with the
+            pose, that explains a forearm's dense voxels, which otherwise pull the palm towards them (the exact
+            method; the paper's has none).
         box_start: with a final density other than the box and no ``coarse_to_fine`` stages, fit first with the
             box density (a stage run to convergence at ``extra_variance``): its basin of convergence is wider (the
             diffuse background takes the voxels an offset segment explains poorly, so they no longer pull it back).
@@ -131,6 +138,7 @@ class ECMConfig:
     sparse_fraction: float = 0.02
     stop: str = "gain"
     box_start: bool = True
+    forearm: bool = True
 
     @property
     def density(self) -> str:
@@ -173,6 +181,9 @@ class ECMInfo:
             (``ECMConfig.sparse_fraction``): it keeps its starting pose too. An empty frame is ``empty``, not
             ``sparse``.
         weights: ``(B, K)`` the mixing weights (K = 17 with the outlier component).
+        forearm: ``(B, 13)`` the forearm term's parameters in the points' frame (mean, covariance, log share of
+            the background), None without the term: with ``weights`` they make the fit's model of the data
+            (:func:`torchhand.nn.mixture_nll` takes both).
         quality: ``(B,)`` in ``[0, 1]``, higher is better: how well the voxels support the fitted hand
             (:func:`~torchhand.estimate.likelihood.fit_quality`: the least supported segment's voxels over those
             its volume predicts; 0 for a frame not fitted).
@@ -190,6 +201,7 @@ class ECMInfo:
     weights: torch.Tensor
     quality: torch.Tensor
     lost: torch.Tensor
+    forearm: torch.Tensor | None = None
 
 
 def check_model_dtype(model: HandModel, **tensors: torch.Tensor) -> None:
@@ -273,30 +285,28 @@ def ecm(
     skip = empty | sparse  # not fitted: they keep the starting pose
     frames = Frames(voxel_features(pts), mask, pose.clone(), n_valid)
     loop = _loop_exact if config.method == "exact" else _loop_paper
+    with_forearm = config.forearm and config.outliers and config.method == "exact"
+    forearm = forearm_start(model, pose) if with_forearm else None
     iters = torch.zeros(B, dtype=torch.long, device=points.device)
     for stage, outlier_log in _stages(model, config, pts, mask, voxel_size):
         stage_frames = dataclasses.replace(frames, outlier_log=outlier_log)
-        result = loop(model, stage_frames, stage, pose, log_weights, skip.clone())
-        pose, log_weights = result.pose, result.log_weights
+        result = loop(model, stage_frames, stage, pose, log_weights, skip.clone(), forearm)
+        pose, log_weights, forearm = result.pose, result.log_weights, result.forearm
         iters = iters + result.iterations
-    quality = _quality(model, stage_frames, stage, pose, log_weights, voxel_size)
+    background = stage_frames.outlier_log  # the final pose's quality, in the last stage's model of the data
+    if forearm is not None:
+        background, _ = background_with_forearm(stage_frames.features[..., 6:9], background, forearm)
+    ev = stage.config.extra_variance
+    quality = pose_quality(model, stage_frames.features, mask, pose, log_weights, background, ev, voxel_size)
     quality = torch.where(skip, torch.zeros_like(quality), quality)
     pose[:, PALM_T] = pose[:, PALM_T] + centre
     pose = torch.where(skip[:, None], model.clamp(init), pose)
     loglik = torch.where(skip, torch.zeros_like(result.loglik), result.loglik)
     lost = ~skip & (quality < LOST_QUALITY)
-    info = ECMInfo(iters, loglik, result.converged & ~skip, empty, sparse, log_weights.exp(), quality, lost)
+    if forearm is not None:
+        forearm = torch.cat([forearm[:, :3] + centre, forearm[:, 3:]], -1)  # in the points' frame
+    info = ECMInfo(iters, loglik, result.converged & ~skip, empty, sparse, log_weights.exp(), quality, lost, forearm)
     return pose, log_weights, info
-
-
-def _quality(model: HandModel, frames: Frames, stage: Stage, pose, log_weights, voxel_size) -> torch.Tensor:
-    """:func:`~torchhand.estimate.likelihood.fit_quality` ``(B,)`` of the final ``pose`` (centred) from one
-    E-step of the last stage."""
-    config = stage.config
-    st = model.state(pose, "none", check=False)
-    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-    resp, _, _ = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
-    return fit_quality(model, resp.sum(-1), frames.n_valid, voxel_size)
 
 
 @dataclass(frozen=True)
@@ -324,6 +334,7 @@ class _EStep:
     stats: Statistics
     prior_weights: torch.Tensor
     log_weights: torch.Tensor
+    forearm: torch.Tensor | None = None
 
 
 def _stages(
@@ -359,21 +370,41 @@ def _counts(resp, resp_out):
 
 
 def _e_step(
-    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, jacobians: Jacobians
+    model: HandModel,
+    frames: Frames,
+    stage: Stage,
+    pose: torch.Tensor,
+    log_weights: torch.Tensor,
+    jacobians: Jacobians,
+    forearm: torch.Tensor | None = None,
 ) -> _EStep:
-    """The E-step of ``frames`` at ``pose (B, 27)`` with ``log_weights (B, K)``, and what follows from it."""
+    """The E-step of ``frames`` at ``pose (B, 27)`` with ``log_weights (B, K)`` (and the forearm term's
+    parameters ``(B, 13)``), and what follows from it."""
     config = stage.config
     st = model.state(pose, jacobians, check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-    resp, resp_out, ll = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, frames.outlier_log)
+    background = frames.outlier_log
+    if forearm is not None:
+        background, share = background_with_forearm(frames.features[..., 6:9], background, forearm)
+    resp, resp_out, ll = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, background)
+    if forearm is not None:  # the forearm term's conditional maximisation, beside the mixing weights'
+        palm_y = st.T_world_segment[:, 0, :3, 1]
+        wrist = st.keypoints[:, 0]
+        forearm = forearm_update(frames.features[..., 6:9], resp_out * share, resp_out, wrist, palm_y, forearm)
     stats = sufficient_statistics_kn(frames.features, resp)
     pw = prior_weights(model, stats.counts, config.prior_weight, config.support_weight)
     new_lw = update_log_weights(_counts(resp, resp_out), stage.floor, stage.outlier_cap)
-    return _EStep(st, ll, stats, pw, new_lw)
+    return _EStep(st, ll, stats, pw, new_lw, forearm)
 
 
 def _loop_exact(
-    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, done: torch.Tensor
+    model: HandModel,
+    frames: Frames,
+    stage: Stage,
+    pose: torch.Tensor,
+    log_weights: torch.Tensor,
+    done: torch.Tensor,
+    forearm: torch.Tensor | None = None,
 ) -> StageResult:
     """Levenberg-Marquardt on the EM surrogate, one forward kinematics per iteration.
 
@@ -396,11 +427,15 @@ def _loop_exact(
         loglik=torch.full((B,), -math.inf, dtype=dt, device=dev),
         iterations=torch.zeros(B, dtype=torch.long, device=dev),
         converged=torch.zeros(B, dtype=torch.bool, device=dev),
+        forearm=None if forearm is None else forearm.clone(),
     )
     W = (~done).nonzero().squeeze(1)  # the working set: indices into the batch
     frames = frames.select(W)
     state = ExactState(
-        lm_start(pose[W], config.damping), log_weights[W], torch.full((len(W),), -math.inf, dtype=dt, device=dev)
+        lm_start(pose[W], config.damping),
+        log_weights[W],
+        torch.full((len(W),), -math.inf, dtype=dt, device=dev),
+        None if forearm is None else forearm[W],
     )
     for _ in range(config.max_iters if len(W) else 0):
         state, step = _exact_iteration(model, frames, stage, state)
@@ -424,7 +459,7 @@ def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: Exac
     config = stage.config
     lm = state.lm
     pose = lm.x
-    e = _e_step(model, frames, stage, pose, state.log_weights, "segments")
+    e = _e_step(model, frames, stage, pose, state.log_weights, "segments", state.forearm)
     objective = e.loglik + joint_prior_logpdf(pose, frames.prior_pose, e.prior_weights)
     objective_fn = ExactObjective(model, e.stats, frames.prior_pose, e.prior_weights, config.extra_variance)
     r, J = objective_fn(pose, e.kinematics)
@@ -437,17 +472,26 @@ def _exact_iteration(model: HandModel, frames: Frames, stage: Stage, state: Exac
     if config.stop == "gain":
         small = small & (gain < config.tol)
     lm.converged = lm.converged | (accept & small) | lm.stalled(config.damping)
-    return ExactState(lm, log_weights, loglik), step
+    forearm = None if state.forearm is None else torch.where(accept[:, None], e.forearm, state.forearm)
+    return ExactState(lm, log_weights, loglik, forearm), step
 
 
 def _write_back(result: StageResult, W: torch.Tensor, state: ExactState) -> None:
     """Copy the working set's state into the stage's result at the batch indices ``W``."""
     result.pose[W], result.log_weights[W], result.loglik[W] = state.lm.x_accepted, state.log_weights, state.loglik
     result.iterations[W], result.converged[W] = state.lm.iterations, state.lm.converged
+    if state.forearm is not None:
+        result.forearm[W] = state.forearm
 
 
 def _loop_paper(
-    model: HandModel, frames: Frames, stage: Stage, pose: torch.Tensor, log_weights: torch.Tensor, done: torch.Tensor
+    model: HandModel,
+    frames: Frames,
+    stage: Stage,
+    pose: torch.Tensor,
+    log_weights: torch.Tensor,
+    done: torch.Tensor,
+    forearm: None = None,
 ) -> StageResult:
     """The paper's loop: E-step, then the clamp / extract / project M-step run to its own convergence.
 

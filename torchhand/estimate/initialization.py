@@ -56,6 +56,7 @@ from torchhand.estimate.em import (
 from torchhand.estimate.likelihood import estimate_voxel_size, initial_log_weights
 from torchhand.estimate.mixture import log_gaussians_kn, outlier_log_density, voxel_features
 from torchhand.estimate.mstep import segment_shape
+from torchhand.estimate.stages import select_rows
 from torchhand.hand.model import HandModel
 from torchhand.hand.prior import MODES, PosePrior, uniform_rotations
 from torchhand.hand.shape import HandShape
@@ -449,7 +450,7 @@ def _run_side(
     w = torch.where(lost & (~lost).any(1, keepdim=True), -math.inf, fscore).argmax(1)
     win = fin[rows, w]  # index into the L refined
     flat = rows * F + w
-    win_info = ECMInfo(*(getattr(info, f.name)[flat] for f in dataclasses.fields(ECMInfo)))
+    win_info = ECMInfo(*(select_rows(getattr(info, f.name), flat) for f in dataclasses.fields(ECMInfo)))
     pose = pose.clone()
     pose[rows, win] = fpose[rows, w]
     score = score.clone()
@@ -578,11 +579,13 @@ def _merge(a: dict, b: dict, use_b: torch.Tensor) -> dict:
     out["kept"] = pick(a["kept"], b["kept"], -1)
     out["refined"] = pick(a["refined"], b["refined"], 0.0)
     out["refined_scores"] = pick(a["refined_scores"], b["refined_scores"], -math.inf)
-    out["ecm"] = ECMInfo(
-        *(
-            torch.where(use_b.reshape(-1, *([1] * (getattr(a["ecm"], f.name).dim() - 1))),
-                        getattr(b["ecm"], f.name), getattr(a["ecm"], f.name))
-            for f in dataclasses.fields(ECMInfo)
-        )
-    )  # fmt: skip
+    out["ecm"] = ECMInfo(*(_pick_rows(use_b, getattr(b["ecm"], f.name), getattr(a["ecm"], f.name))
+                           for f in dataclasses.fields(ECMInfo)))  # fmt: skip
     return out
+
+
+def _pick_rows(use_b: torch.Tensor, b: torch.Tensor | None, a: torch.Tensor | None) -> torch.Tensor | None:
+    """Per row, ``b`` where ``use_b (B,)`` else ``a``; None where either is absent."""
+    if a is None or b is None:
+        return None
+    return torch.where(use_b.reshape(-1, *([1] * (a.dim() - 1))), b, a)

@@ -11,6 +11,9 @@ Every caller builds its objective from these pieces: the ECM loops and :func:`~t
 - The *mixing weights*: :func:`initial_log_weights` (proportional to the segments' volumes, the background at
   its starting weight) and their floor, :func:`mixing_weight_floor` (a fraction of each segment's volume share,
   :data:`OUTLIER_WEIGHT_FLOOR` for the background).
+- The *forearm*: part of the background, a Gaussian below the wrist (:func:`forearm_start`) whose share, mean
+  and covariance are fitted with the pose (:func:`forearm_update`), so that a forearm's dense voxels are
+  explained as what they are and do not pull the palm (:func:`background_with_forearm`).
 - The *joint prior*: :func:`joint_prior_logpdf`, a quadratic pull of the joint angles towards the frame's start.
 - The voxel size the occupied density and the sparse flag need: :func:`estimate_voxel_size`,
   :func:`expected_voxels`.
@@ -25,9 +28,11 @@ Shapes: ``B`` frames, ``N`` voxels, ``K`` components (16 segments, 17 with the b
 
 from __future__ import annotations
 
+import math
+
 import torch
 
-from torchhand.estimate.mixture import outlier_log_density
+from torchhand.estimate.mixture import e_step_kn, outlier_log_density
 from torchhand.hand.model import HandModel
 from torchhand.layout import JOINTS
 
@@ -46,6 +51,15 @@ __all__ = [
     "LOST_QUALITY",
     "segment_support",
     "fit_quality",
+    "pose_quality",
+    "FOREARM_START",
+    "FOREARM_STD_RANGE",
+    "FOREARM_ANCHOR",
+    "FOREARM_SHARE_START",
+    "FOREARM_PARAMS",
+    "forearm_start",
+    "background_with_forearm",
+    "forearm_update",
 ]
 
 #: the background's densities: uniform over the voxels' bounding box (the paper's), over at least twice the
@@ -200,3 +214,104 @@ def fit_quality(
     or with a digit where there are none, has a segment that explains few voxels and scores near 0. A fit is
     ``lost`` below :data:`LOST_QUALITY`."""
     return segment_support(model, counts, n_valid, voxel_size).amin(-1)
+
+
+def pose_quality(
+    model: HandModel,
+    features: torch.Tensor,
+    mask: torch.Tensor,
+    pose: torch.Tensor,
+    log_weights: torch.Tensor,
+    background: torch.Tensor | None,
+    extra_variance: float,
+    voxel_size: float | torch.Tensor,
+) -> torch.Tensor:
+    """:func:`fit_quality` ``(B,)`` of ``pose (B, 27)`` from one E-step on the voxels' features ``(B, N, 10)``
+    (:func:`~torchhand.estimate.mixture.voxel_features`), ``mask (B, N)``, with ``log_weights (B, K)``, the
+    background's log-density (``(B,)``, per voxel ``(B, N)``, or None without it) and the segments blurred by
+    ``extra_variance``."""
+    st = model.state(pose, "none", check=False)
+    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], extra_variance)
+    resp, _, _ = e_step_kn(features, mask, st.means, P, logdet, log_weights, background)
+    return fit_quality(model, resp.sum(-1), mask.sum(-1), voxel_size)
+
+
+# ---------------------------------------------------------------------------------------------- the forearm
+#: the forearm term's start below the wrist keypoint along the palm's axis, and its standard deviations along and
+#: across that axis (m): about the forearm's first 6 cm
+FOREARM_START = (0.035, 0.017, 0.012)
+#: the range of the forearm Gaussian's standard deviations (m): never as thin as a finger, never wider than 4 cm
+FOREARM_STD_RANGE = (0.006, 0.04)
+#: the forearm's centre stays at least this far beyond the wrist keypoint along the palm's axis (m)
+FOREARM_ANCHOR = 0.01
+#: the forearm's starting share of the background
+FOREARM_SHARE_START = 0.5
+#: the forearm term's parameters per frame: mean (3), covariance (9, row-major), log of its share of the background
+FOREARM_PARAMS = 13
+
+_LOG_2PI = math.log(2 * math.pi)
+
+
+def forearm_start(model: HandModel, pose: torch.Tensor) -> torch.Tensor:
+    """The forearm term's starting parameters ``(B, 13)`` at ``pose (B, 27)``: a Gaussian centred
+    :data:`FOREARM_START` below the wrist keypoint along the palm's ``-y`` axis (the forearm's direction with the
+    wrist straight), at :data:`FOREARM_SHARE_START` of the background."""
+    st = model.state(pose, "none", check=False)
+    R = st.T_world_segment[:, 0, :3, :3]
+    centre, along, across = FOREARM_START
+    m = st.keypoints[:, 0] - centre * R[..., :, 1]
+    S = R @ torch.diag(pose.new_tensor([across**2, along**2, across**2])) @ R.transpose(-1, -2)
+    share = pose.new_full((pose.shape[0], 1), math.log(FOREARM_SHARE_START))
+    return torch.cat([m, S.reshape(-1, 9), share], -1)
+
+
+def _forearm_parts(forearm: torch.Tensor):
+    return forearm[:, :3], forearm[:, 3:12].reshape(-1, 3, 3), forearm[:, 12]
+
+
+def background_with_forearm(
+    points: torch.Tensor, uniform_log: torch.Tensor, forearm: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The background's log-density per voxel ``(B, N)`` with the forearm term: the mixture ``(1 - a) u + a
+    N(x; m, S)`` of the uniform density ``u`` (``uniform_log (B,)``, :func:`background_log_density`) and the forearm
+    Gaussian (``forearm (B, 13)``: ``m``, ``S``, ``log a``), at ``points (B, N, 3)``; and the forearm's share of it
+    ``(B, N)`` (the responsibility of the forearm within the background). Differentiable in the points and the
+    parameters."""
+    m, S, log_a = _forearm_parts(forearm)
+    L = torch.linalg.cholesky(S)
+    z = torch.linalg.solve_triangular(L, (points - m[:, None]).transpose(1, 2), upper=False)  # (B, 3, N)
+    half_logdet = torch.diagonal(L, dim1=-2, dim2=-1).log().sum(-1)
+    f = log_a[:, None] - 0.5 * (z * z).sum(1) - half_logdet[:, None] - 1.5 * _LOG_2PI
+    total = torch.logaddexp(uniform_log[:, None] + torch.log1p(-log_a.exp())[:, None], f)
+    return total, (f - total).exp()
+
+
+def forearm_update(
+    points: torch.Tensor,
+    forearm_resp: torch.Tensor,
+    background_resp: torch.Tensor,
+    wrist: torch.Tensor,
+    palm_y: torch.Tensor,
+    forearm: torch.Tensor,
+) -> torch.Tensor:
+    """The forearm term's conditional maximisation ``(B, 13)``: its share of the background, mean and covariance
+    from the voxels' forearm responsibilities ``forearm_resp (B, N)`` (the background's ``background_resp (B, N)``
+    times the forearm's share of it), the covariance's standard deviations held within :data:`FOREARM_STD_RANGE`
+    and the centre at least :data:`FOREARM_ANCHOR` beyond the ``wrist (B, 3)`` along ``-palm_y (B, 3)`` (the
+    palm's axis), so that the term describes what lies beyond the wrist and never a part of the hand. A frame
+    whose forearm explains fewer than 3 voxels keeps its mean and covariance."""
+    m0, S0, _ = _forearm_parts(forearm)
+    n_f = forearm_resp.sum(-1)
+    share = (n_f / background_resp.sum(-1).clamp(min=1e-12)).clamp(1e-3, 0.999)
+    m = (forearm_resp[..., None] * points).sum(1) / n_f.clamp(min=1e-12)[:, None]
+    d = points - m[:, None]
+    S = torch.einsum("bn,bni,bnj->bij", forearm_resp, d, d) / n_f.clamp(min=1e-12)[:, None, None]
+    lam, V = torch.linalg.eigh(0.5 * (S + S.transpose(-1, -2)).double())
+    lo, hi = FOREARM_STD_RANGE
+    S = (V @ torch.diag_embed(lam.clamp(lo**2, hi**2)) @ V.transpose(-1, -2)).to(points.dtype)
+    beyond = ((m - wrist) * -palm_y).sum(-1)
+    m = m + (FOREARM_ANCHOR - beyond).clamp(min=0)[:, None] * -palm_y
+    ok = n_f > 3
+    m = torch.where(ok[:, None], m, m0)
+    S = torch.where(ok[:, None, None], S, S0)
+    return torch.cat([m, S.reshape(-1, 9), share.log()[:, None]], -1)

@@ -119,7 +119,8 @@ def e_step(
     Args:
         points: ``(B, N, 3)``, mask: ``(B, N)`` bool. means, precisions, logdets: the 16 Gaussians.
         log_weights: ``(B, K)`` log mixing weights, K = 16, or 17 with the outlier component last.
-        outlier_logdensity: ``(B,)`` log density of the uniform outlier component (needed when K = 17).
+        outlier_logdensity: ``(B,)`` log density of the uniform outlier component (needed when K = 17), or per
+            voxel ``(B, N)`` (the background with the forearm term).
 
     Returns:
         responsibilities ``(B, N, K)`` (rows of padded voxels are zero) and the log-likelihood ``(B,)``
@@ -161,7 +162,10 @@ def e_step_kn(
     if log_weights.shape[-1] == NUM_COMPONENTS:
         if outlier_logdensity is None:
             raise ValueError(f"e_step: {NUM_COMPONENTS} weights need outlier_logdensity")
-        out = (outlier_logdensity + log_weights[:, NUM_SEGMENTS])[:, None].expand_as(top)
+        if outlier_logdensity.dim() == 2:  # per voxel (B, N): the background with the forearm term
+            out = outlier_logdensity + log_weights[:, NUM_SEGMENTS, None]
+        else:
+            out = (outlier_logdensity + log_weights[:, NUM_SEGMENTS])[:, None].expand_as(top)
         top = torch.maximum(top, out)
     # clamped: keeps exp out of slow float32 denormals
     if inplace:

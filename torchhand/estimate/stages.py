@@ -16,7 +16,7 @@ import torch
 
 from torchhand.solver import LMState
 
-__all__ = ["Frames", "StageResult", "ExactState"]
+__all__ = ["Frames", "StageResult", "ExactState", "select_rows"]
 
 
 @dataclass
@@ -39,19 +39,21 @@ class Frames:
 
     def select(self, keep: torch.Tensor) -> Frames:
         """The frames ``keep`` (indices or a bool mask over the batch)."""
-        return Frames(**{f.name: _select_rows(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
+        return Frames(**{f.name: select_rows(getattr(self, f.name), keep) for f in dataclasses.fields(self)})
 
 
 @dataclass
 class StageResult:
     """A stage's outcome per frame: pose ``(B, 27)``, log_weights ``(B, K)``, loglik ``(B,)`` (of the accepted
-    pose's E-step), iterations ``(B,)``, converged ``(B,)``."""
+    pose's E-step), iterations ``(B,)``, converged ``(B,)``, the forearm term's parameters ``(B, 13)`` (None
+    without it)."""
 
     pose: torch.Tensor
     log_weights: torch.Tensor
     loglik: torch.Tensor
     iterations: torch.Tensor
     converged: torch.Tensor
+    forearm: torch.Tensor | None = None
 
 
 @dataclass
@@ -64,17 +66,21 @@ class ExactState:
             the accepted pose.
         log_weights: ``(B, K)`` the mixing weights that the accepted pose's E-step gives.
         loglik: ``(B,)`` the accepted pose's log-likelihood.
+        forearm: ``(B, 13)`` the forearm term's parameters that the accepted pose's E-step gives (None without
+            the term; :func:`~torchhand.estimate.likelihood.forearm_update`).
     """
 
     lm: LMState
     log_weights: torch.Tensor
     loglik: torch.Tensor
+    forearm: torch.Tensor | None = None
 
     def select(self, keep: torch.Tensor) -> ExactState:
         """The state of the frames ``keep``."""
-        return ExactState(self.lm.select(keep), self.log_weights[keep], self.loglik[keep])
+        forearm = select_rows(self.forearm, keep)
+        return ExactState(self.lm.select(keep), self.log_weights[keep], self.loglik[keep], forearm)
 
 
-def _select_rows(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
+def select_rows(t: torch.Tensor | None, keep: torch.Tensor) -> torch.Tensor | None:
     """``t[keep]`` (rows of the batch: indices or a bool mask), None for None."""
     return None if t is None else t[keep]

@@ -15,6 +15,7 @@ from torchhand.estimate.health import FrameHealth, HealthMonitor
 from torchhand.estimate.hull import camera_centers_for, fit_hull, predicted_phantoms
 from torchhand.estimate.initialization import initialize
 from torchhand.estimate.likelihood import estimate_voxel_size
+from torchhand.estimate.stages import select_rows
 from torchhand.estimate.track_config import TrackConfig, TrackConfigError
 from torchhand.hand.model import HandModel
 from torchhand.hand.motions import DIGIT_JOINTS
@@ -123,7 +124,7 @@ def _fit_restarts(model, pts, mask, start, log_weights, config, phantom):
     gain = score.gather(1, best[:, None])[:, 0] - score[:, 0]
     best = torch.where(gain > RESTART_MARGIN * fit_mask.sum(-1).clamp(min=1), best, torch.zeros_like(best))
     pick = torch.arange(S, device=best.device) * H + best
-    fields = {f.name: getattr(info, f.name)[pick] for f in dataclasses.fields(info)}
+    fields = {f.name: select_rows(getattr(info, f.name), pick) for f in dataclasses.fields(info)}
     fields["iterations"] = info.iterations.reshape(S, H).sum(1)
     return pose[pick], lw[pick], type(info)(**fields), best
 
@@ -381,8 +382,11 @@ def _recover(model, pts, mask, start, pose, log_weights, info, h: FrameHealth, m
     log_weights[idx] = torch.where(sel[idx], r_lw, log_weights[idx])
     fields = {}
     for f in dataclasses.fields(info):
-        v = getattr(info, f.name).clone()
-        rv = getattr(r_info.ecm, f.name)
+        v, rv = getattr(info, f.name), getattr(r_info.ecm, f.name)
+        if v is None or rv is None:  # a field one of the fits has not (the forearm term's parameters)
+            fields[f.name] = None
+            continue
+        v = v.clone()
         if f.name == "iterations":
             rv = rv + v[idx]  # both fits' iterations
         v[idx] = torch.where(better[idx].reshape(-1, *([1] * (v.dim() - 1))), rv.to(v.dtype), v[idx])

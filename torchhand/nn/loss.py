@@ -22,8 +22,10 @@ from torch import nn
 
 from torchhand.errors import DTypeError, ShapeError, TorchhandError, check_same_device, check_tensor
 from torchhand.estimate.likelihood import (
+    FOREARM_PARAMS,
     OUTLIER_DENSITIES,
     background_log_density,
+    background_with_forearm,
     initial_log_weights,
     segment_precisions,
 )
@@ -85,6 +87,7 @@ def mixture_loglik(
     voxel_size: float | torch.Tensor | None = None,
     extra_variance: float = 0.0,
     centre: bool = True,
+    forearm: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-voxel log-likelihoods ``(..., N)`` (0 on padding) of ``points`` under the hand at ``pose``.
 
@@ -99,6 +102,13 @@ def mixture_loglik(
     if log_weights is not None and log_weights.shape[-1] != K:
         raise ShapeError(f"log_weights: expected {K} components (outliers={outliers}), got {log_weights.shape[-1]}")
     lead, N = pose.shape[:-1], points.shape[-2]
+    if forearm is not None:
+        if not outliers:
+            raise TorchhandError("forearm: the forearm term is part of the background; expected outliers=True")
+        if not isinstance(forearm, torch.Tensor) or forearm.shape != (*lead, FOREARM_PARAMS):
+            got = tuple(forearm.shape) if isinstance(forearm, torch.Tensor) else type(forearm).__name__
+            raise ShapeError(f"forearm: expected shape {(*lead, FOREARM_PARAMS)}, got {got}")
+        forearm = _to_model_dtype(model, "forearm", forearm).reshape(-1, FOREARM_PARAMS)
     device_type = points.device.type
     pose = _to_model_dtype(model, "pose", pose)
     points = _to_model_dtype(model, "points", points)
@@ -117,6 +127,8 @@ def mixture_loglik(
             c = pts.sum(1) / mf.sum(1).clamp(min=1)
             pts = (pts - c[:, None]) * mf
             means = means - c[:, None]
+            if forearm is not None:
+                forearm = torch.cat([forearm[:, :3] - c, forearm[:, 3:]], -1)
         P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], extra_variance)
         if log_weights is None:
             log_weights = initial_log_weights(model, B, outliers, outlier_weight)
@@ -124,8 +136,12 @@ def mixture_loglik(
             log_weights = log_weights.reshape(B, K)
         logp = log_gaussians_kn(voxel_features(pts), means, P, logdet, log_weights[:, :NUM_SEGMENTS])  # (B, 16, N)
         if outliers:
-            out = log_weights[:, NUM_SEGMENTS] + background_log_density(pts, m, outlier_density, voxel_size)  # (B,)
-            logp = torch.cat([logp, out[:, None, None].expand(B, 1, N)], 1)
+            out = background_log_density(pts, m, outlier_density, voxel_size)  # (B,)
+            if forearm is None:
+                out = out[:, None].expand(B, N)
+            else:
+                out, _ = background_with_forearm(pts, out, forearm)  # (B, N)
+            logp = torch.cat([logp, (log_weights[:, NUM_SEGMENTS, None] + out)[:, None]], 1)
         ll = torch.logsumexp(logp, 1)
         ll = torch.where(m, ll, torch.zeros_like(ll))
     return ll.reshape(*lead, N)
@@ -143,6 +159,7 @@ def mixture_nll(
     voxel_size: float | torch.Tensor | None = None,
     extra_variance: float = 0.0,
     centre: bool = True,
+    forearm: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Observed-data negative log-likelihood ``(...)`` of voxel frames under the hand at ``pose``.
 
@@ -165,6 +182,9 @@ def mixture_nll(
             coarse-to-fine blur; ``WIDE_BASIN`` values widen the loss's basin too).
         centre: compute on points and means shifted by each frame's voxel centroid (the same value; the float32
             quadratic forms stay accurate far from the origin).
+        forearm: ``(..., 13)`` the forearm term of the background
+            (:func:`~torchhand.estimate.likelihood.background_with_forearm`): pass ``ecm``'s ``info.forearm`` with
+            its weights to score its fit (None: the background without it).
 
     Returns:
         ``(...)`` the negative log-likelihood summed over the valid voxels, in the model's dtype. Differentiable
@@ -179,7 +199,7 @@ def mixture_nll(
     """
     return -mixture_loglik(
         model, pose, points, mask, log_weights, outliers, outlier_weight, outlier_density, voxel_size,
-        extra_variance, centre,
+        extra_variance, centre, forearm,
     ).sum(-1)  # fmt: skip
 
 

@@ -99,7 +99,9 @@ class HandRefiner(nn.Module):
             is a submodule: ``.to()`` moves it, its state_dict (and learnable shape) is the refiner's.
         backward: the gradient contract, one of ``"none"``, ``"implicit"``, ``"unroll"`` (module
             :mod:`torchhand.nn.implicit`).
-        config: ECM settings (default :func:`refiner_config`: coarse-to-fine on).
+        config: ECM settings (default :func:`refiner_config`: coarse-to-fine on). Its forearm term
+            (``ECMConfig.forearm``) is used with ``backward="none"`` and no polishing only: the gradient modes
+            differentiate :func:`~torchhand.nn.mixture_nll`'s model of the data, whose background then has none.
         prior: a :class:`~torchhand.hand.prior.PosePrior` whose ``energy`` (times ``prior_scale``) joins the
             refined objective: the ECM solution is then polished by Newton steps on the log-posterior with it.
         hessian: the implicit mode's Hessian, ``"exact"`` (double backward) or ``"gauss-newton"`` (the M-step's
@@ -225,7 +227,9 @@ class HandRefiner(nn.Module):
             if voxel_size is None:
                 voxel_size = estimate_voxel_size(points.detach(), mask)
             voxel_size = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device).expand(points.shape[0])
-            fit_cfg = dataclasses.replace(cfg, voxel_size=voxel_size)
+            # the gradient modes differentiate the loss's model of the data, which holds no forearm term
+            plain = self.backward == "none" and self.polish_iters == 0
+            fit_cfg = dataclasses.replace(cfg, voxel_size=voxel_size, forearm=cfg.forearm and plain)
             pose, log_weights, info = ecm(model, points.detach(), mask, start, config=fit_cfg)
         ecm_pose = pose
         fitted = ~(info.empty | info.sparse)
@@ -275,6 +279,7 @@ class HandRefiner(nn.Module):
             ll = mixture_loglik(
                 model, out_pose.detach(), points.detach(), mask, log_weights.detach(), outliers=cfg.outliers,
                 outlier_density=cfg.density, voxel_size=voxel_size, extra_variance=cfg.extra_variance,
+                forearm=info.forearm,
             ).sum(-1)  # fmt: skip
             ll = torch.where(fitted, ll, torch.zeros_like(ll))
             if out_pose is ecm_pose:  # the ECM fit as it is: its own quality
