@@ -348,22 +348,23 @@ def frame_errors(model: HandModel, pose: torch.Tensor, keypoints: torch.Tensor) 
 # ------------------------------------------------------------------------------------------ refinement
 def refine(model: HandModel, points: torch.Tensor, mask: torch.Tensor, init: torch.Tensor, batch: int):
     """:class:`torchhand.nn.HandRefiner` (its defaults, ``backward="none"``) from ``init (S, 27)``, ``batch``
-    frames per call. Returns ``(pose (S, 27), converged (S,), iterations (S,), seconds)``."""
+    frames per call. Returns ``(pose (S, 27), converged (S,), iterations (S,), lost (S,), seconds)``."""
     from torchhand.nn import HandRefiner
 
     refiner = HandRefiner(model)
-    poses, conv, iters = [], [], []
+    poses, conv, iters, lost = [], [], [], []
     t0 = time.perf_counter()
     for i in range(0, init.shape[0], batch):
         res = refiner(points[i : i + batch], mask[i : i + batch], init_pose=init[i : i + batch])
         poses.append(res.pose)
         conv.append(res.converged)
         iters.append(res.iterations)
-    return torch.cat(poses), torch.cat(conv), torch.cat(iters), time.perf_counter() - t0
+        lost.append(res.lost)
+    return torch.cat(poses), torch.cat(conv), torch.cat(iters), torch.cat(lost), time.perf_counter() - t0
 
 
 # ------------------------------------------------------------------------------------------ the run
-def _summary(err: torch.Tensor, converged: torch.Tensor | None = None, iterations=None) -> dict:
+def _summary(err: torch.Tensor, converged: torch.Tensor | None = None, iterations=None, lost=None) -> dict:
     e = err.double() * 1e3
     out = {
         "mean_mm": float(e.mean()),
@@ -375,6 +376,12 @@ def _summary(err: torch.Tensor, converged: torch.Tensor | None = None, iteration
     if converged is not None:
         out["converged"] = float(converged.double().mean())
         out["mean_iterations"] = float(iterations.double().mean())
+    if lost is not None:  # the refiner's own verdict: the frames a user would keep as pseudo-labels
+        kept = ~lost
+        out["kept"] = float(kept.double().mean())
+        out["kept_mean_mm"] = float(e[kept].mean()) if bool(kept.any()) else float("nan")
+        out["lost_above_10mm"] = float(lost[e > 10].double().mean()) if bool((e > 10).any()) else float("nan")
+        out["lost_below_3mm"] = float(lost[e < 3].double().mean()) if bool((e < 3).any()) else float("nan")
     return out
 
 
@@ -399,22 +406,26 @@ def targets(results: dict) -> dict:
         out["self_supervised_refined_within_1.5x"] = {"value": ratio, "bound": 1.5, "met": ratio <= 1.5}
         conv = results["self_supervised_refined"]["converged"]
         out["refiner_converged_at_least_95pct_self_supervised"] = {"value": conv, "bound": 0.95, "met": conv >= 0.95}
+        kept = results["self_supervised_refined"]["kept_mean_mm"] / sref["kept_mean_mm"]
+        out["self_supervised_kept_within_1.5x"] = {"value": kept, "bound": 1.5, "met": kept <= 1.5}
     return out
 
 
 def format_table(results: dict) -> str:
     """The results as a Markdown table (one row per variant that ran)."""
     rows = [
-        "| variant | mean mm | median mm | 90th pct mm | frames < 5 mm | refiner converged |",
-        "|---|---|---|---|---|---|",
+        "| variant | mean mm | median mm | 90th pct mm | frames < 5 mm | refiner converged | not lost "
+        "| not lost: mean mm |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for key, label in VARIANTS:
         r = results.get(key)
         if r is None:
             continue
         conv = f"{r['converged']:.1%}" if "converged" in r else "-"
+        kept = f"{r['kept']:.1%} | {r['kept_mean_mm']:.2f}" if "kept" in r else "- | -"
         rows.append(f"| {label} | {r['mean_mm']:.2f} | {r['median_mm']:.2f} | {r['p90_mm']:.2f} | "
-                    f"{r['below_5mm']:.1%} | {conv} |")  # fmt: skip
+                    f"{r['below_5mm']:.1%} | {conv} | {kept} |")  # fmt: skip
     return "\n".join(rows)
 
 
@@ -500,10 +511,11 @@ def run(config: TrainConfig, log=print) -> dict:
         history[key] = dataclasses.asdict(hist)
         pose = predict(model, net, test, config)
         results[key] = _summary(frame_errors(model, pose, test["keypoints"]))
-        refined, conv, iters, seconds = refine(model, full["points"], full["mask"], pose, config.refine_batch)
+        refined, conv, iters, lost, seconds = refine(model, full["points"], full["mask"], pose, config.refine_batch)
         saved[key] = {"network": net.state_dict(), "pose": pose, "refined_pose": refined, "converged": conv}
+        saved[key]["lost"] = lost
         timing[f"refine_{key}"] = seconds
-        results[f"{key}_refined"] = _summary(frame_errors(model, refined, test["keypoints"]), conv, iters)
+        results[f"{key}_refined"] = _summary(frame_errors(model, refined, test["keypoints"]), conv, iters, lost)
         log(f"{key}: network {results[key]['mean_mm']:.2f} mm, + refiner {results[f'{key}_refined']['mean_mm']:.2f} mm "
             f"({seconds:.0f} s)")  # fmt: skip
     timing["total"] = time.perf_counter() - t_start

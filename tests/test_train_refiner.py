@@ -72,7 +72,12 @@ def test_quick_run_end_to_end(tmp_path, monkeypatch, capsys):
     assert res["supervised_refined"]["mean_mm"] < 0.5 * res["supervised"]["mean_mm"]
     assert res["self_supervised_refined"]["median_mm"] < 0.5 * res["self_supervised"]["median_mm"]
     assert 0 < res["supervised_refined"]["converged"] <= 1
-    assert set(payload["targets"]) >= {"refined_error_at_most_a_third", "self_supervised_refined_within_1.5x"}
+    assert set(payload["targets"]) >= {"refined_error_at_most_a_third", "self_supervised_refined_within_1.5x",
+                                       "self_supervised_kept_within_1.5x"}  # fmt: skip
+    # the refiner's verdict: the frames it keeps (not lost) are the closer ones
+    for key in ("supervised_refined", "self_supervised_refined"):
+        r = res[key]
+        assert 0 < r["kept"] <= 1 and r["kept_mean_mm"] <= r["mean_mm"] + 1e-9
     # the label sets were generated with distinct seeds and are reused by a rerun
     manifests = [json.loads((out / f"labels_{s}" / "manifest.json").read_text()) for s in ("train", "test")]
     assert manifests[0]["config"]["seed"] != manifests[1]["config"]["seed"]

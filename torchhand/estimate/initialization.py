@@ -19,10 +19,11 @@ The fit runs in stages, each one batched call over all frames x hypotheses, cutt
 1. *screen*, on a fixed subsample of ``screen_voxels`` voxels per frame: every hypothesis is scored at its
    start by one E-step (:func:`score_hypotheses`: blurred segments, no Jacobians); the ``screen_keep`` best per
    frame run ``screen_iters`` coarse ECM iterations (:func:`~torchhand.estimate.em.ecm`, extra variance
-   ``screen_variance``, box outlier density);
+   ``screen_variance``, box outlier density, no forearm term: fitted to a hypothesis far off, the term would
+   explain the voxels it misses);
 2. *refine*: the ``keep`` best (log-likelihood per voxel) run the coarse-to-fine ECM stages
    (``ECMConfig.coarse_to_fine``, default :data:`~torchhand.estimate.em.WIDE_BASIN`) on ``refine_voxels``
-   voxels;
+   voxels (no forearm term either);
 3. *final*: the ``finalists`` best run the final ECM stage (the given ``ECMConfig``) on all voxels, with tight
    tolerances; the best log-posterior (the final log-likelihood, minus ``prior_weight`` times the pose prior's
    energy) among the fits not ``lost`` (:attr:`~torchhand.estimate.em.ECMInfo.lost`: a segment without the
@@ -380,6 +381,7 @@ def _run_side(
     screen_cfg = dataclasses.replace(
         config.final_config(), coarse_to_fine=(), extra_variance=config.screen_variance, outlier_density="box",
         max_iters=config.screen_iters, sparse_fraction=0.0, voxel_size=voxel_size.repeat_interleave(G),
+        forearm=False,  # far-off hypotheses: a free forearm term would explain the voxels they miss
     )  # fmt: skip
     spose, _, sinfo = ecm(
         model,
@@ -410,7 +412,7 @@ def _run_side(
     refine_cfg = dataclasses.replace(
         config.final_config(), sparse_fraction=0.0, voxel_size=voxel_size.repeat_interleave(L),
         outlier_density="box", max_iters=config.refine_iters, extra_variance=config.final_config().coarse_to_fine[-1],
-        coarse_to_fine=config.final_config().coarse_to_fine[:-1],
+        coarse_to_fine=config.final_config().coarse_to_fine[:-1], forearm=False,
     )  # fmt: skip
     pose, _, info = ecm(
         model,
