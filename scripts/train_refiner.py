@@ -43,6 +43,7 @@ import torch
 from torch import nn
 
 from torchhand.errors import TorchhandError
+from torchhand.estimate.likelihood import OUTLIER_DENSITIES
 from torchhand.hand.model import HandModel
 from torchhand.nn import (
     PoseHead,
@@ -101,6 +102,11 @@ class TrainConfig:
         refine_batch: frames per refiner call.
         blur: extra variances (m^2) of the self-supervised loss's first stages, coarse to fine (each an equal share
             of the epochs, then the last share without), which widen its basin as ``WIDE_BASIN`` does the ECM's.
+        loss_density: the self-supervised loss's background density (``mixture_nll``'s ``outlier_density``), also
+            the one that picks its best hypothesis: ``"box"``, as the estimator's coarse stages use, whose gradient
+            reaches the network from every voxel however far off its prediction (with the estimator's ``"diffuse"``
+            the voxels a far-off prediction misses go to the background: measured 12.9 against 8.2 mm for the
+            self-supervised network alone, and 5.8 against 4.9 mm for the supervised one's chosen hypothesis).
         seed: of the network initialisation and the training draws.
         threads: ``torch.set_num_threads`` (None: leave it).
     """
@@ -124,6 +130,7 @@ class TrainConfig:
     hypotheses: int = 4
     refine_batch: int = 64
     blur: tuple[float, ...] = (1e-4, 2.5e-5)
+    loss_density: str = "box"
     seed: int = 0
     threads: int | None = 1
 
@@ -147,6 +154,8 @@ class TrainConfig:
             raise TorchhandError(f"test_seed: expected a seed other than train_seed={self.train_seed}")
         if self.epochs < 0 or self.self_epochs < 0 or self.hypotheses < 1:
             raise TorchhandError("epochs, self_epochs: expected >= 0; hypotheses: expected >= 1")
+        if self.loss_density not in OUTLIER_DENSITIES:
+            raise TorchhandError(f"loss_density: expected one of {OUTLIER_DENSITIES}, got {self.loss_density!r}")
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -301,7 +310,8 @@ def train_network(
             if supervised:  # mean keypoint distance (mm) of each hypothesis
                 per = hypothesis_keypoint_error(model, head, train["keypoints_c"][b]) * 1e3
             else:  # NLL per voxel of each hypothesis
-                per = hypothesis_nll(model, head, q, mask, _blur(config, epoch / max(epochs, 1)))
+                blur = _blur(config, epoch / max(epochs, 1))
+                per = hypothesis_nll(model, head, q, mask, blur, outlier_density=config.loss_density)
             loss = winner_takes_all(per, relax=0.05)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -330,7 +340,8 @@ def predict(model: HandModel, net: PosePointNet, data: dict, config: TrainConfig
     for i in range(0, q.shape[0], 256):
         head = net(q[i : i + 256])
         if net.hypotheses > 1:
-            pick = best_hypothesis(hypothesis_nll(model, head, q[i : i + 256], mask[i : i + 256]))
+            nll = hypothesis_nll(model, head, q[i : i + 256], mask[i : i + 256], outlier_density=config.loss_density)
+            pick = best_hypothesis(nll)
         else:
             pick = torch.zeros(head.t.shape[0], dtype=torch.long)
         poses.append(head.select(pick).world_pose(data["mu"][i : i + 256], data["A"][i : i + 256]))
