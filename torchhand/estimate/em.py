@@ -17,7 +17,6 @@ from torchhand.estimate.likelihood import (
     LOST_QUALITY,
     OUTLIER_DENSITIES,
     background_log_density,
-    background_with_forearm,
     estimate_voxel_size,
     expected_voxels,
     forearm_start,
@@ -293,9 +292,7 @@ def ecm(
         result = loop(model, stage_frames, stage, pose, log_weights, skip.clone(), forearm)
         pose, log_weights, forearm = result.pose, result.log_weights, result.forearm
         iters = iters + result.iterations
-    background = stage_frames.outlier_log  # the final pose's quality, in the last stage's model of the data
-    if forearm is not None:
-        background, _ = background_with_forearm(stage_frames.features[..., 6:9], background, forearm)
+    background, _ = stage_frames.background(forearm)  # the final pose's quality, in the last stage's model
     ev = stage.config.extra_variance
     quality = pose_quality(model, stage_frames.features, mask, pose, log_weights, background, ev, voxel_size)
     quality = torch.where(skip, torch.zeros_like(quality), quality)
@@ -383,9 +380,7 @@ def _e_step(
     config = stage.config
     st = model.state(pose, jacobians, check=False)
     P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
-    background = frames.outlier_log
-    if forearm is not None:
-        background, share = background_with_forearm(frames.features[..., 6:9], background, forearm)
+    background, share = frames.background(forearm)
     resp, resp_out, ll = e_step_kn(frames.features, frames.mask, st.means, P, logdet, log_weights, background)
     if forearm is not None:  # the forearm term's conditional maximisation, beside the mixing weights'
         palm_y = st.T_world_segment[:, 0, :3, 1]

@@ -581,13 +581,7 @@ def _merge(a: dict, b: dict, use_b: torch.Tensor) -> dict:
     out["kept"] = pick(a["kept"], b["kept"], -1)
     out["refined"] = pick(a["refined"], b["refined"], 0.0)
     out["refined_scores"] = pick(a["refined_scores"], b["refined_scores"], -math.inf)
-    out["ecm"] = ECMInfo(*(_pick_rows(use_b, getattr(b["ecm"], f.name), getattr(a["ecm"], f.name))
-                           for f in dataclasses.fields(ECMInfo)))  # fmt: skip
+    # the fits' outcomes row by row (a field one side has not, the forearm term's parameters, is left out)
+    fields = [(getattr(a["ecm"], f.name), getattr(b["ecm"], f.name)) for f in dataclasses.fields(ECMInfo)]
+    out["ecm"] = ECMInfo(*(None if x is None or y is None else pick(x, y, 0) for x, y in fields))
     return out
-
-
-def _pick_rows(use_b: torch.Tensor, b: torch.Tensor | None, a: torch.Tensor | None) -> torch.Tensor | None:
-    """Per row, ``b`` where ``use_b (B,)`` else ``a``; None where either is absent."""
-    if a is None or b is None:
-        return None
-    return torch.where(use_b.reshape(-1, *([1] * (a.dim() - 1))), b, a)

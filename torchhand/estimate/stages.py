@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
+from torchhand.estimate.likelihood import background_with_forearm
 from torchhand.solver import LMState
 
 __all__ = ["Frames", "StageResult", "ExactState", "select_rows"]
@@ -36,6 +37,14 @@ class Frames:
     prior_pose: torch.Tensor
     n_valid: torch.Tensor
     outlier_log: torch.Tensor | None = None
+
+    def background(self, forearm: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The background's log-density, ``outlier_log`` or with the forearm term's parameters ``forearm (B, 13)``
+        per voxel ``(B, N)`` (:func:`~torchhand.estimate.likelihood.background_with_forearm`), and the forearm's
+        share of it ``(B, N)`` (None without the term)."""
+        if forearm is None:
+            return self.outlier_log, None
+        return background_with_forearm(self.features[..., 6:9], self.outlier_log, forearm)
 
     def select(self, keep: torch.Tensor) -> Frames:
         """The frames ``keep`` (indices or a bool mask over the batch)."""

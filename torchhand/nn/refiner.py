@@ -23,10 +23,9 @@ from torchhand.estimate.likelihood import (
     LOST_QUALITY,
     background_log_density,
     estimate_voxel_size,
-    fit_quality,
-    segment_precisions,
+    pose_quality,
 )
-from torchhand.estimate.mixture import e_step_kn, voxel_features
+from torchhand.estimate.mixture import voxel_features
 from torchhand.hand.model import HandModel
 from torchhand.layout import NUM_KEYPOINTS, NUM_PARAMS, PALM_T
 from torchhand.nn.implicit import (
@@ -302,15 +301,13 @@ class HandRefiner(nn.Module):
 
 
 def _quality(model: HandModel, pose, points, mask, log_weights, config: ECMConfig) -> torch.Tensor:
-    """:func:`~torchhand.estimate.likelihood.fit_quality` ``(B,)`` of ``pose (B, 27)`` on ``points (B, N, 3)``,
-    ``mask (B, N)`` from one E-step with ``log_weights (B, K)`` and the final stage of ``config`` (its extra
-    variance and background density, its ``voxel_size (B,)``), centred on the voxels as ECM computes it."""
+    """:func:`~torchhand.estimate.likelihood.pose_quality` ``(B,)`` of ``pose (B, 27)`` on ``points (B, N, 3)``,
+    ``mask (B, N)`` with ``log_weights (B, K)`` and the final stage of ``config`` (its extra variance and background
+    density, its ``voxel_size (B,)``), centred on the voxels as ECM computes it."""
     n = mask.sum(1)
     centre = (points * mask[..., None]).sum(1) / n.clamp(min=1)[:, None]
     pts = (points - centre[:, None]) * mask[..., None]
     shifted = torch.cat([pose[:, PALM_T] - centre, pose[:, 3:]], -1)
-    st = model.state(shifted, "none", check=False)
-    P, logdet = segment_precisions(model, st.T_world_segment[..., :3, :3], config.extra_variance)
     olog = background_log_density(pts, mask, config.density, config.voxel_size) if config.outliers else None
-    resp, _, _ = e_step_kn(voxel_features(pts), mask, st.means, P, logdet, log_weights, olog)
-    return fit_quality(model, resp.sum(-1), n, config.voxel_size)
+    features = voxel_features(pts)
+    return pose_quality(model, features, mask, shifted, log_weights, olog, config.extra_variance, config.voxel_size)
